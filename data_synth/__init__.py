@@ -1,0 +1,1 @@
+"""data_synth: stereo recordings rendered from FE ground truth, with calibration frames."""

@@ -1,0 +1,1 @@
+"""inversion: parallel random-forest Bayesian optimisation, polish, identifiability, diagnosis."""

@@ -1,0 +1,3 @@
+from softscope.cli import main
+
+raise SystemExit(main())

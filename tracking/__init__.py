@@ -1,0 +1,1 @@
+"""tracking: pin detection, 2D tracks, stereo correspondence, triangulation, specimen frame."""
