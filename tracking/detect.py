@@ -1,0 +1,389 @@
+"""Pin detection with sub-pixel centres.
+
+Two stages, the recipe that gets close to the Cramer-Rao bound:
+
+1. a fast seed detector: a difference of Gaussians (band-pass at the pin's size) in a region
+   of interest, local maxima above ``k_sigma`` times the robustly estimated noise;
+2. a model fit per seed: an elliptical disc with a blurred (erf) edge on a constant
+   background, ``I = b + a * erfc(k (rho - 1)) / 2`` with ``rho^2 = d^T A d``, fitted to the
+   raw pixels of a small patch by batched Levenberg-Marquardt (all pins of a frame at once,
+   vectorised numpy). The fit also gives each centre's covariance (``s^2 (J^T J)^-1``).
+
+A projected disc is an ellipse whose centre is the projected pin centre to within
+~1e-3 px for pins of a few pixels, so no perspective correction is applied.
+
+Image coordinates: ``uv[..., 0]`` = column, ``uv[..., 1]`` = row, pixel centres at integers
+(OpenCV's convention, as :mod:`calibration.camera`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import erfc
+
+_SQRT_PI = float(np.sqrt(np.pi))
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Pins found in one image.
+
+    Attributes
+    ----------
+    uv : (N, 2) sub-pixel centres, px.
+    cov : (N, 2, 2) centre covariances, px^2.
+    amplitude : (N,) pin contrast (signed by polarity: positive = brighter than background).
+    radius : (N,) mean radius of the fitted ellipse, px.
+    rms : (N,) fit residual RMS, intensity units.
+    ok : (N,) the fit converged to a plausible pin.
+    """
+
+    uv: np.ndarray
+    cov: np.ndarray
+    amplitude: np.ndarray
+    radius: np.ndarray
+    rms: np.ndarray
+    ok: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+    def subset(self, mask: np.ndarray) -> "Detections":
+        return Detections(self.uv[mask], self.cov[mask], self.amplitude[mask],
+                          self.radius[mask], self.rms[mask], self.ok[mask])
+
+    @staticmethod
+    def empty() -> "Detections":
+        z = np.zeros(0)
+        return Detections(np.zeros((0, 2)), np.zeros((0, 2, 2)), z, z, z, np.zeros(0, bool))
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Detector settings.
+
+    Attributes
+    ----------
+    radius_px : expected pin radius in the image, px (estimated from the first frame by
+        :func:`estimate_radius` if None).
+    polarity : ``"bright"`` (pins brighter than their surroundings), ``"dark"`` or ``"auto"``.
+    k_sigma : seed threshold in units of the band-passed image's noise.
+    model : ``"disc"`` (blurred elliptical disc, default) or ``"gaussian"``.
+    iterations : Levenberg-Marquardt iterations.
+    """
+
+    radius_px: float | None = None
+    polarity: str = "auto"
+    k_sigma: float = 8.0
+    model: str = "disc"
+    iterations: int = 12
+
+
+# --------------------------------------------------------------------------- seeds
+def bandpass(image: np.ndarray, radius_px: float) -> np.ndarray:
+    """Difference of Gaussians tuned to blobs of ``radius_px`` (float32, same shape)."""
+    import cv2
+
+    s1 = max(0.5, 0.5 * radius_px)
+    k2 = 2 * int(round(2.5 * radius_px + 1.0)) + 1
+    img = np.asarray(image, np.float32)
+    # The wide surround: two box filters (O(1) per pixel, close to a Gaussian).
+    surround = cv2.blur(cv2.blur(img, (k2, k2)), (k2, k2))
+    return cv2.GaussianBlur(img, (0, 0), s1) - surround
+
+
+def noise_level(response: np.ndarray) -> float:
+    """Robust (MAD) noise sigma of a band-passed image, on a subsample for speed."""
+    sub = response[::3, ::3].ravel()
+    med = np.median(sub)
+    return float(1.4826 * np.median(np.abs(sub - med))) + 1e-6
+
+
+def find_seeds(response: np.ndarray, radius_px: float, threshold: float,
+               sign: float) -> tuple[np.ndarray, np.ndarray]:
+    """Local extrema of ``sign * response`` above ``threshold``: integer (N, 2) uv and values."""
+    import cv2
+
+    r = sign * response
+    k = 2 * max(1, int(round(radius_px))) + 1
+    dil = cv2.dilate(r, np.ones((k, k), np.uint8))
+    mask = (r >= dil) & (r > threshold)
+    rows, cols = np.nonzero(mask)
+    vals = r[rows, cols]
+    order = np.argsort(-vals)
+    uv = np.stack([cols[order], rows[order]], 1)
+    # Plateaus produce several equal maxima side by side: keep the strongest of each cluster.
+    keep = np.ones(len(uv), bool)
+    for i in range(len(uv)):
+        if keep[i]:
+            close = np.abs(uv[i + 1:] - uv[i]).max(1) < k
+            keep[i + 1:][close] = False
+    return uv[keep].astype(float), vals[order][keep]
+
+
+def estimate_radius(image: np.ndarray, polarity: str = "auto",
+                    roi: tuple[int, int, int, int] | None = None) -> tuple[float, str]:
+    """Estimate the pins' image radius (px) and polarity from the strongest blobs.
+
+    Scans a few band-pass scales and keeps the one with the strongest normalised response;
+    returns ``(radius_px, "bright" | "dark")``.
+    """
+    img = _crop(image, roi)[0]
+    best = (-np.inf, 3.0, "bright")
+    for r in (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0):
+        resp = bandpass(img, r)
+        sig = noise_level(resp)
+        for pol, sign in (("bright", 1.0), ("dark", -1.0)):
+            if polarity not in ("auto", pol):
+                continue
+            _, vals = find_seeds(resp, r, 6 * sig, sign)
+            if len(vals) < 3:
+                continue
+            score = float(np.median(vals[: min(len(vals), 20)])) / sig
+            if score > best[0]:
+                best = (score, r, pol)
+    if not np.isfinite(best[0]):
+        return 3.0, "bright" if polarity == "auto" else polarity
+    # Refine: fit the strongest seeds at the chosen scale and take the median fitted radius.
+    r0, pol = best[1], best[2]
+    det = detect(img, DetectorConfig(radius_px=r0, polarity=pol))
+    if len(det) and det.ok.any():
+        r0 = float(np.median(det.radius[det.ok]))
+    return r0, pol
+
+
+def _crop(image: np.ndarray, roi: tuple[int, int, int, int] | None
+          ) -> tuple[np.ndarray, int, int]:
+    if roi is None:
+        return image, 0, 0
+    x0, y0, x1, y1 = roi
+    h, w = image.shape[:2]
+    x0, y0 = max(0, int(x0)), max(0, int(y0))
+    x1, y1 = min(w, int(x1)), min(h, int(y1))
+    return image[y0:y1, x0:x1], x0, y0
+
+
+# --------------------------------------------------------------------------- model fit
+def _patches(image: np.ndarray, centres: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2h+1, 2h+1) patches around integer centres (edge-clamped) and their origins."""
+    h, w = image.shape
+    c = np.round(centres).astype(int)
+    c[:, 0] = np.clip(c[:, 0], half, w - 1 - half)
+    c[:, 1] = np.clip(c[:, 1], half, h - 1 - half)
+    off = np.arange(-half, half + 1)
+    rows = c[:, 1, None, None] + off[None, :, None]
+    cols = c[:, 0, None, None] + off[None, None, :]
+    return image[rows, cols].astype(float), c
+
+
+def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: str = "bright",
+             model: str = "disc", iterations: int = 12) -> Detections:
+    """Fit the pin model around each seed (batched Levenberg-Marquardt).
+
+    Parameters
+    ----------
+    image : (H, W) grayscale.
+    seeds : (N, 2) approximate centres (uv, px).
+    radius_px : expected pin radius, px (sets the patch size and the initial shape).
+    polarity : ``"bright"`` or ``"dark"``.
+    model : ``"disc"`` or ``"gaussian"``.
+
+    Returns
+    -------
+    Detections (centres in full-image pixel coordinates).
+    """
+    seeds = np.asarray(seeds, float).reshape(-1, 2)
+    n = len(seeds)
+    if n == 0:
+        return Detections.empty()
+    half = int(np.ceil(2.2 * radius_px + 2))
+    h, w = image.shape
+    if h < 2 * half + 1 or w < 2 * half + 1:
+        return Detections.empty()
+    P, c = _patches(image, seeds, half)
+    sign = 1.0 if polarity == "bright" else -1.0
+    P = sign * P
+    off = np.arange(-half, half + 1, dtype=float)
+    X = np.broadcast_to(off[None, :], (2 * half + 1, 2 * half + 1)).ravel()
+    Y = np.broadcast_to(off[:, None], (2 * half + 1, 2 * half + 1)).ravel()
+    Z = P.reshape(n, -1)
+    m = Z.shape[1]
+
+    # Initial values: border median as background, weighted centroid, moments for the shape.
+    border = np.concatenate([P[:, 0, :], P[:, -1, :], P[:, 1:-1, 0], P[:, 1:-1, -1]], 1)
+    b = np.median(border, 1)
+    wgt = np.clip(Z - b[:, None], 0, None)
+    R2 = X ** 2 + Y ** 2
+    wgt = wgt * (R2[None, :] <= (1.6 * radius_px + 1) ** 2)
+    sw = wgt.sum(1) + 1e-9
+    cx = (wgt * X).sum(1) / sw
+    cy = (wgt * Y).sum(1) / sw
+    a = np.max(Z, 1) - b
+    r_init = max(radius_px, 0.8)
+    gauss = model == "gaussian"
+    if gauss:
+        A0 = 1.0 / (0.5 * r_init) ** 2
+    else:
+        A0 = 1.0 / r_init ** 2
+    # parameters: cx cy A11 A12 A22 a b [logk] gx gy (background gradient, per px)
+    npar = 9 if gauss else 10
+    theta = np.zeros((n, npar))
+    theta[:, 0], theta[:, 1] = cx, cy
+    theta[:, 2], theta[:, 3], theta[:, 4] = A0, 0.0, A0
+    theta[:, 5], theta[:, 6] = a, b
+    if not gauss:
+        theta[:, 7] = np.log(max(2.0, 1.2 * r_init))
+    ig = npar - 2  # index of the background gradient
+    Xs, Ys = X / half, Y / half
+
+    def model_and_jac(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dx = X[None, :] - th[:, 0:1]
+        dy = Y[None, :] - th[:, 1:2]
+        A11, A12, A22 = th[:, 2:3], th[:, 3:4], th[:, 4:5]
+        q = A11 * dx * dx + 2 * A12 * dx * dy + A22 * dy * dy
+        q = np.maximum(q, 1e-12)
+        aa, bb = th[:, 5:6], th[:, 6:7]
+        J = np.empty(th.shape[:1] + (m, npar))
+        if gauss:
+            S = np.exp(-0.5 * q)
+            dS_dq = -0.5 * S
+        else:
+            k = np.exp(th[:, 7:8])
+            rho = np.sqrt(q)
+            zz = k * (rho - 1.0)
+            S = 0.5 * erfc(zz)
+            g = np.exp(-zz * zz) / _SQRT_PI
+            dS_drho = -k * g
+            dS_dq = dS_drho / (2 * rho)
+            J[:, :, 7] = aa * (-g * zz)
+        # dq/dcx = -2 (A11 dx + A12 dy)
+        J[:, :, 0] = aa * dS_dq * (-2 * (A11 * dx + A12 * dy))
+        J[:, :, 1] = aa * dS_dq * (-2 * (A12 * dx + A22 * dy))
+        J[:, :, 2] = aa * dS_dq * dx * dx
+        J[:, :, 3] = aa * dS_dq * 2 * dx * dy
+        J[:, :, 4] = aa * dS_dq * dy * dy
+        J[:, :, 5] = S
+        J[:, :, 6] = 1.0
+        J[:, :, ig] = Xs
+        J[:, :, ig + 1] = Ys
+        return bb + aa * S + th[:, ig:ig + 1] * Xs + th[:, ig + 1:ig + 2] * Ys, J
+
+    lam = np.full(n, 1e-2)
+    F, J = model_and_jac(theta)
+    res = Z - F
+    cost = (res * res).sum(1)
+    eye = np.eye(npar)[None]
+    for _ in range(iterations):
+        Jt = J.transpose(0, 2, 1)
+        JtJ = Jt @ J
+        Jtr = (Jt @ res[..., None])[..., 0]
+        D = np.einsum("nii->ni", JtJ) + 1e-12
+        Aug = JtJ + lam[:, None, None] * D[:, :, None] * eye
+        try:
+            step = np.linalg.solve(Aug, Jtr[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            step = np.zeros_like(theta)
+            for i in range(n):
+                try:
+                    step[i] = np.linalg.solve(Aug[i], Jtr[i])
+                except np.linalg.LinAlgError:
+                    pass
+        trial = theta + step
+        # Keep the ellipse positive definite and the centre inside the patch.
+        bad = (trial[:, 2] <= 0) | (trial[:, 4] <= 0) | \
+              (trial[:, 2] * trial[:, 4] - trial[:, 3] ** 2 <= 0) | \
+              (np.abs(trial[:, 0]) > half) | (np.abs(trial[:, 1]) > half)
+        F2, J2 = model_and_jac(np.where(bad[:, None], theta, trial))
+        res2 = Z - F2
+        cost2 = (res2 * res2).sum(1)
+        better = (cost2 < cost) & ~bad
+        theta[better] = trial[better]
+        res[better], J[better], cost[better] = res2[better], J2[better], cost2[better]
+        lam = np.where(better, lam * 0.3, lam * 10.0)
+        lam = np.clip(lam, 1e-7, 1e7)
+        if np.all(np.abs(step[:, :2]) < 2e-3):
+            break
+    JtJ = J.transpose(0, 2, 1) @ J
+    s2 = cost / max(m - npar, 1)
+    try:
+        cov_full = np.linalg.inv(JtJ) * s2[:, None, None]
+    except np.linalg.LinAlgError:
+        cov_full = np.full((n, npar, npar), np.nan)
+        for i in range(n):
+            try:
+                cov_full[i] = np.linalg.inv(JtJ[i]) * s2[i]
+            except np.linalg.LinAlgError:
+                pass
+    cov = cov_full[:, :2, :2]
+    detA = theta[:, 2] * theta[:, 4] - theta[:, 3] ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        radius = 1.0 / np.sqrt(np.sqrt(np.maximum(detA, 1e-30)))
+        if gauss:
+            radius = 2.0 * radius  # report ~ the visible radius (2 sigma)
+    rms = np.sqrt(cost / m)
+    amp = theta[:, 5]
+    ok = (amp > 0) & np.isfinite(cov).all((1, 2)) & (detA > 0) & \
+        (np.abs(theta[:, 0]) < half - 1) & (np.abs(theta[:, 1]) < half - 1) & \
+        (radius > 0.3) & (radius < 3.0 * radius_px + 2) & (amp > 3 * rms)
+    uv = np.stack([c[:, 0] + theta[:, 0], c[:, 1] + theta[:, 1]], 1)
+    return Detections(uv, cov, sign * amp, radius, rms, ok)
+
+
+def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
+           roi: tuple[int, int, int, int] | None = None, noise: float | None = None,
+           near: np.ndarray | None = None, near_radius: np.ndarray | float | None = None
+           ) -> Detections:
+    """Detect pins in an image (or in ``roi = (x0, y0, x1, y1)``, px, end-exclusive).
+
+    Parameters
+    ----------
+    image : (H, W) grayscale.
+    config : detector settings; ``radius_px`` and ``polarity`` must be known (see
+        :func:`estimate_radius`), else they are estimated here.
+    roi : search region; detections keep full-image coordinates.
+    noise : band-pass noise sigma if already known (saves its estimate).
+    near, near_radius : (K, 2) positions and (K,) radii, px: fit only seeds within
+        ``near_radius`` of one of them (the tracker's predictions), which is what keeps
+        tracking fast.
+
+    Returns
+    -------
+    Detections of the plausible pins (failed fits dropped), strongest first.
+    """
+    image = np.asarray(image, np.float32)
+    radius, pol = config.radius_px, config.polarity
+    if radius is None or pol == "auto":
+        r_est, pol_est = estimate_radius(image, pol, roi)
+        radius = radius or r_est
+        pol = pol_est if pol == "auto" else pol
+    sub, x0, y0 = _crop(image, roi)
+    if sub.shape[0] < 5 or sub.shape[1] < 5:
+        return Detections.empty()
+    resp = bandpass(sub, radius)
+    sig = noise if noise is not None else noise_level(resp)
+    sign = 1.0 if pol == "bright" else -1.0
+    seeds, _ = find_seeds(resp, radius, config.k_sigma * sig, sign)
+    if len(seeds) == 0:
+        return Detections.empty()
+    seeds = seeds + [x0, y0]
+    if near is not None and len(seeds):
+        near = np.asarray(near, float).reshape(-1, 2)
+        rad = np.broadcast_to(np.asarray(near_radius if near_radius is not None else np.inf,
+                                         float), (len(near),))
+        d = np.linalg.norm(seeds[:, None, :] - near[None, :, :], axis=2)
+        seeds = seeds[(d <= rad[None, :] + 1.5).any(1)]
+        if len(seeds) == 0:
+            return Detections.empty()
+    det = fit_pins(image, seeds, radius, pol, config.model, config.iterations)
+    det = det.subset(det.ok)
+    # Two seeds may converge on one pin: keep one.
+    if len(det) > 1:
+        keep = np.ones(len(det), bool)
+        for i in range(len(det)):
+            if keep[i]:
+                d = np.linalg.norm(det.uv[i + 1:] - det.uv[i], axis=1)
+                keep[i + 1:][d < max(1.0, 0.8 * radius)] = False
+        det = det.subset(keep)
+    return det

@@ -1,0 +1,286 @@
+"""Registration: from the cameras' world frame into the specimen frame (mm, x along, z up).
+
+Why not the obvious recipe. The pins along one edge are collinear, so a rigid (Kabsch) fit
+of frame 0 to their material coordinates leaves the roll about the edge free, and it
+forces frame 0 onto the flat material line, flattening whatever sag (gravity) frame 0
+already has - precisely the signal a diagnosis needs. :func:`kabsch` is kept only for
+comparison and for non-collinear fixed features (a reference board).
+
+What defines the frame here (:func:`register_clamped`), from what does not deform or is
+known:
+
+* the clamps: at a clamped end the specimen neither moves nor turns, so near each clamp
+  the pins' frame-0 displacement from their material positions must look like
+  ``u_y, u_z ~ c2 s^2 + c3 s^3 (+ c4 s^4)`` and ``u_x ~ c1 s + c2 s^2`` in the distance
+  ``s`` from the clamp (zero value, and zero slope across the beam). The polynomial
+  coefficients are eliminated per clamp (variable projection); what is left fixes
+  translation, pitch and yaw without assuming frame 0 is flat;
+* the actuator: its known direction of motion (default +z) seen in the pins next to it
+  over the sequence fixes the roll about the edge, and the side the cameras stand on
+  fixes which end of the edge is x = 0.
+
+The result is a :class:`Registration`: the rigid map, what defined it and the fit
+residual; ``Registration.apply(Y, delta)`` applies it perturbed by 6 nuisance parameters
+(rotation vector, rad; translation, mm) so the inversion can refine it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from calibration.camera import rodrigues, rotation_to_rvec
+from softscope.errors import ComputationError, InputError
+from tracking.experiment import ExperimentInfo
+
+
+@dataclass(frozen=True)
+class Registration:
+    """A rigid map from the cameras' world frame to the specimen frame: ``Z = R Y + t``.
+
+    Attributes
+    ----------
+    R : (3, 3) rotation; t : (3,) translation, mm.
+    reversed_ids : True if the tracks' order along the edge runs against the pins' x.
+    defined_by : what fixed the frame (for the output files and the report).
+    residual_mm : RMS residual of the registration fit, mm.
+    details : figures of the fit (per-term residuals, actuator angle, ...).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    reversed_ids: bool = False
+    defined_by: str = ""
+    residual_mm: float = float("nan")
+    details: dict = field(default_factory=dict)
+
+    def apply(self, Y: np.ndarray, delta: np.ndarray | None = None) -> np.ndarray:
+        """Map points (..., 3) (cameras' frame, mm) into the specimen frame.
+
+        ``delta`` (6,) perturbs the map: ``Z = rodrigues(delta[:3]) @ (R Y + t) + delta[3:]``,
+        i.e. a small rigid motion in the specimen frame (rad, mm), the 6 nuisance
+        parameters an inversion can fit.
+        """
+        Y = np.asarray(Y, float)
+        Z = Y @ self.R.T + self.t
+        if delta is not None:
+            delta = np.asarray(delta, float).reshape(6)
+            Z = Z @ rodrigues(delta[:3]).T + delta[3:]
+        return Z
+
+    def apply_cov(self, C: np.ndarray) -> np.ndarray:
+        """Rotate covariances (..., 3, 3) into the specimen frame."""
+        return self.R @ C @ self.R.T
+
+    @property
+    def params(self) -> np.ndarray:
+        """The map as 6 numbers: rotation vector (rad) and translation (mm)."""
+        return np.concatenate([rotation_to_rvec(self.R), self.t])
+
+    def to_dict(self) -> dict:
+        return {"R": self.R.tolist(), "t_mm": self.t.tolist(),
+                "reversed_ids": self.reversed_ids, "defined_by": self.defined_by,
+                "residual_mm": self.residual_mm, "details": self.details}
+
+
+def registration_function(Y: np.ndarray, registration: Registration):
+    """A function of the 6 nuisance parameters returning the registered points.
+
+    ``f(delta (6,)) -> (..., 3)``: ``f(0)`` is the registration itself.
+    """
+    Z0 = registration.apply(Y)
+
+    def f(delta: np.ndarray) -> np.ndarray:
+        delta = np.asarray(delta, float).reshape(6)
+        return Z0 @ rodrigues(delta[:3]).T + delta[3:]
+
+    return f
+
+
+# --------------------------------------------------------------------------- Kabsch
+def kabsch(Y: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid map ``X ~ R Y + t`` for (N, 3) point sets (no scale).
+
+    For collinear points the rotation about their line is arbitrary: use only with points
+    that span a plane (a reference board, clamp features) or for comparison.
+    """
+    Y = np.asarray(Y, float)
+    X = np.asarray(X, float)
+    cy, cx = Y.mean(0), X.mean(0)
+    H = (Y - cy).T @ (X - cx)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cx - R @ cy
+
+
+def register_kabsch(Y0: np.ndarray, X: np.ndarray) -> Registration:
+    """The naive registration (rigid fit of frame 0 to the material coordinates)."""
+    R, t = kabsch(Y0, X)
+    r = np.sqrt(np.mean(np.sum((Y0 @ R.T + t - X) ** 2, 1)))
+    return Registration(R, t, False, "kabsch fit of frame 0 to the material coordinates "
+                        "(roll about a collinear edge undetermined; flattens frame-0 sag)",
+                        float(r))
+
+
+# --------------------------------------------------------------------------- clamps + actuator
+def _triad(a_src: np.ndarray, b_src: np.ndarray, a_dst: np.ndarray, b_dst: np.ndarray
+           ) -> np.ndarray:
+    """Rotation taking a_src -> a_dst exactly and b_src into the plane of (a_dst, b_dst)."""
+    def frame(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        e1 = a / np.linalg.norm(a)
+        e2 = b - e1 * (e1 @ b)
+        e2 /= np.linalg.norm(e2)
+        return np.stack([e1, e2, np.cross(e1, e2)], 1)
+
+    return frame(a_dst, b_dst) @ frame(a_src, b_src).T
+
+
+def _zone_design(s: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Design matrices for u_x (value zero at the clamp) and u_y/u_z (zero value and slope)."""
+    if n >= 5:
+        Ax = np.stack([s, s ** 2, s ** 3], 1)
+        Ayz = np.stack([s ** 2, s ** 3, s ** 4], 1)
+    else:
+        Ax = np.stack([s, s ** 2], 1)
+        Ayz = np.stack([s ** 2, s ** 3], 1)
+    return Ax, Ayz
+
+
+def _project_out(A: np.ndarray) -> np.ndarray:
+    """The projector onto the orthogonal complement of A's columns."""
+    Q, _ = np.linalg.qr(A)
+    return np.eye(len(A)) - Q @ Q.T
+
+
+def register_clamped(Y: np.ndarray, info: ExperimentInfo, camera_centres: np.ndarray,
+                     ref_frame: int = 0, zone_pins: int | None = None) -> Registration:
+    """Register trajectories using the clamps, the actuator's direction and the camera side.
+
+    Parameters
+    ----------
+    Y : (F, P, 3) triangulated pins in the cameras' world frame, mm, in track order (NaN
+        where missing; frame ``ref_frame`` must be complete).
+    info : the experiment (material coordinates, clamp positions, actuator).
+    camera_centres : (C, 3) camera centres in the same world frame, mm.
+    ref_frame : the frame whose shape is compared with the material coordinates.
+    zone_pins : pins per clamp used for the clamp condition (default max(3, P // 4)).
+
+    Returns
+    -------
+    Registration (apply it to Y in track order; ``reversed_ids`` says whether track i is
+    the experiment's pin P-1-i in x order).
+
+    Raises
+    ------
+    InputError if the experiment lacks clamps or the actuator, or the reference frame is
+    incomplete; ComputationError if the actuator motion is too small to fix the roll.
+    """
+    Y = np.asarray(Y, float)
+    F, P, _ = Y.shape
+    if P != info.n_pins:
+        raise InputError(f"{P} tracked pins but the experiment declares {info.n_pins}")
+    Y0 = Y[ref_frame]
+    if not np.isfinite(Y0).all():
+        raise InputError(f"frame {ref_frame}: not every pin was triangulated; the "
+                         "registration needs every pin in the reference frame")
+    if len(info.clamp_x) == 0:
+        raise InputError(f"{info.source}: no clamp position known; the registration needs "
+                         "the clamped ends (or use register_kabsch with fixed features)")
+    if info.actuator_x is None:
+        raise InputError(f"{info.source}: no actuator position known; it fixes the roll")
+    order = np.argsort(info.pins_X[:, 0], kind="stable")
+    Xs = info.pins_X[order]  # material coordinates in x order
+    # Actuator: the pins nearest to it; their displacement direction over the sequence.
+    k_act = max(1, min(3, P // 6))
+    act = np.argsort(np.abs(Xs[:, 0] - info.actuator_x))[:k_act]
+    candidates = []
+    for rev in (False, True):
+        ids = np.arange(P)[::-1] if rev else np.arange(P)
+        Yr = Y[:, ids]            # track rows re-ordered so row j is the j-th pin in x order
+        D = (Yr[:, act] - Yr[ref_frame, act][None]).reshape(-1, 3)
+        D = D[np.isfinite(D).all(1)]
+        if len(D) < 3:
+            raise ComputationError("the pins next to the actuator were not seen enough "
+                                   "to find its direction of motion")
+        nrm = np.linalg.norm(D, axis=1)
+        travel = float(nrm.max())
+        _, _, vt = np.linalg.svd(D, full_matrices=False)
+        d_cal = vt[0] * np.sign(vt[0] @ D[np.argmax(nrm)])
+        moving = nrm > 0.5 * travel
+        # Edge direction in frame 0, oriented from the first to the last pin in x order.
+        c0 = Yr[ref_frame].mean(0)
+        _, _, vt0 = np.linalg.svd(Yr[ref_frame] - c0)
+        e_cal = vt0[0] * np.sign(vt0[0] @ (Yr[ref_frame, -1] - Yr[ref_frame, 0]))
+        ex_spec = Xs[-1] - Xs[0]
+        R0 = _triad(e_cal, d_cal, ex_spec, info.actuator_direction)
+        t0 = Xs.mean(0) - R0 @ Yr[ref_frame].mean(0)
+        cams = np.asarray(camera_centres, float) @ R0.T + t0
+        pins_y = float(np.median(Xs[:, 1]))
+        mid_y = info.width_mm / 2 if info.width_mm else np.inf
+        cams_should_be_below = pins_y < mid_y
+        side_ok = bool(np.all(cams[:, 1] < pins_y) if cams_should_be_below
+                       else np.all(cams[:, 1] > pins_y))
+        candidates.append((side_ok, rev, Yr, d_cal, travel, int(moving.sum()), R0, t0))
+    ok = [c for c in candidates if c[0]]
+    if len(ok) != 1:
+        raise ComputationError("cannot tell which end of the pin row is x = 0: the cameras "
+                               "are not clearly on the pins' side of the specimen")
+    _, rev, Yr, d_cal, travel, n_moving, R0, t0 = ok[0]
+    Y0 = Yr[ref_frame]
+    noise_hint = 0.01  # mm; only sets the relative weight of the actuator term
+    if travel < 20 * noise_hint:
+        raise ComputationError(f"the actuator moved the pins next to it by only {travel:.3f} "
+                               "mm: too little to fix the roll about the pin row")
+    # Clamp zones: pins nearest each clamp on the span side.
+    zp = zone_pins or max(3, P // 4)
+    zones = []
+    span_mid = info.actuator_x
+    for xc in info.clamp_x:
+        side = np.sign(span_mid - xc) or 1.0
+        s_all = (Xs[:, 0] - xc) * side
+        idx = np.where(s_all >= 0)[0]
+        idx = idx[np.argsort(s_all[idx])][:zp]
+        if len(idx) < 3:
+            continue
+        s = s_all[idx]
+        Ax, Ayz = _zone_design(s, len(idx))
+        zones.append((idx, _project_out(Ax), _project_out(Ayz), side))
+    if not zones:
+        raise InputError(f"{info.source}: fewer than 3 pins beside every clamp; the clamp "
+                         "condition cannot fix the frame")
+    w_act = travel * np.sqrt(max(n_moving, 1))
+
+    def residual(p: np.ndarray) -> np.ndarray:
+        R = rodrigues(p[:3]) @ R0
+        t = t0 + p[3:]
+        U = Y0 @ R.T + t - Xs
+        out = []
+        for idx, Px, Pyz, side in zones:
+            u = U[idx]
+            out += [Px @ u[:, 0], Pyz @ u[:, 1], Pyz @ u[:, 2]]
+        d = R @ d_cal
+        out.append(w_act * (d - info.actuator_direction)[:])
+        return np.concatenate(out)
+
+    sol = least_squares(residual, np.zeros(6), method="lm", xtol=1e-12, ftol=1e-12)
+    R = rodrigues(sol.x[:3]) @ R0
+    t = t0 + sol.x[3:]
+    r = residual(sol.x)
+    n_zone = sum(3 * len(z[0]) for z in zones)
+    zone_rms = float(np.sqrt(np.mean(r[:n_zone] ** 2)))
+    ang = float(np.degrees(np.arccos(np.clip((R @ d_cal) @ info.actuator_direction, -1, 1))))
+    Z0 = Y0 @ R.T + t
+    dof = n_zone - sum(z[1].shape[0] - np.trace(z[1]) + 2 * (z[2].shape[0] - np.trace(z[2]))
+                       for z in zones) - 6 + 3
+    zone_desc = ", ".join(f"x={xc:g} mm ({len(z[0])} pins)" for xc, z in zip(info.clamp_x, zones))
+    desc = (f"clamps at {zone_desc}: zero displacement and slope at the clamp; roll from the "
+            f"actuator's direction of motion at x={info.actuator_x:g} mm "
+            f"({travel:.1f} mm travel); x = 0 end from the cameras' side")
+    details = {"zone_residual_rms_mm": zone_rms, "actuator_angle_deg": ang,
+               "actuator_travel_mm": travel, "dof": int(round(dof)),
+               "frame0_rms_from_material_mm": float(np.sqrt(np.mean(np.sum((Z0 - Xs) ** 2, 1)))),
+               "frame0_max_sag_mm": float(np.min(Z0[:, 2] - Xs[:, 2]))}
+    return Registration(R, t, rev, desc, zone_rms, details)

@@ -1,0 +1,356 @@
+"""2D pin tracks with stable IDs.
+
+Each frame: predict every track (constant velocity), detect pins only inside a region of
+interest around the predictions, assign detections to tracks optimally
+(``scipy.optimize.linear_sum_assignment``) within a gate, then check the assignment against
+the pins' known order along the edge. The rules that keep IDs stable:
+
+* a track may go unseen for up to ``max_gap`` frames (occlusion, a failed fit); its search
+  gate grows with the gap, but never beyond ``0.45`` of the distance to its neighbouring
+  predictions, so a resumed track cannot take its neighbour's pin;
+* an assignment that would reverse two pins' order along the edge is refused (both become
+  "missed, ambiguous" for that frame) instead of silently swapping them;
+* a detection whose radius or contrast is far from the pin's own (a pin half hidden behind
+  the pusher, a reflection) is rejected, because its centre would be biased.
+
+IDs are the pins' order along the edge in the first frame (see :meth:`PinTracker.start`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from softscope.errors import InputError
+from tracking.detect import (DetectorConfig, Detections, bandpass, detect, estimate_radius,
+                             noise_level)
+
+# Per pin-frame flags (bit field).
+MISSED = 1        # no detection assigned in this frame (values are NaN)
+AMBIGUOUS = 2     # another detection competed for this pin, or an order conflict
+REJECTED = 4      # a detection was found but its shape/contrast was implausible
+LOST = 8          # unseen for more than max_gap frames (until the end or until found)
+GROSS = 16        # 3D: reprojection residual beyond the gross-error threshold
+ONE_VIEW = 32     # 3D: seen in one camera only (no 3D point)
+
+FLAG_NAMES = {MISSED: "missed", AMBIGUOUS: "ambiguous", REJECTED: "rejected", LOST: "lost",
+              GROSS: "gross", ONE_VIEW: "one_view"}
+
+
+def flag_text(flags: int) -> str:
+    """'ok' or the '|'-joined names of the set flags."""
+    names = [n for b, n in FLAG_NAMES.items() if int(flags) & b]
+    return "|".join(names) if names else "ok"
+
+
+QUALITY_DTYPE = np.dtype([
+    ("frame", "i4"), ("n_detections", "i4"), ("n_tracked", "i4"), ("n_missed", "i4"),
+    ("n_ambiguous", "i4"), ("n_rejected", "i4"), ("max_innovation_px", "f4"),
+    ("noise", "f4"), ("roi_x0", "i4"), ("roi_y0", "i4"), ("roi_x1", "i4"), ("roi_y1", "i4"),
+])
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracker settings (pixels and frames).
+
+    Attributes
+    ----------
+    gate_px : largest accepted distance between prediction and detection after one frame.
+    gate_growth_px : how much the gate grows per missed frame.
+    max_gap : frames a pin may go unseen before it is reported lost.
+    roi_margin_px : margin of the region of interest around the predictions.
+    velocity_smoothing : weight of the newest velocity estimate (0..1).
+    radius_tolerance : accepted relative deviation of a detection's radius from the pin's.
+    """
+
+    gate_px: float = 10.0
+    gate_growth_px: float = 3.0
+    max_gap: int = 30
+    roi_margin_px: float = 25.0
+    velocity_smoothing: float = 0.6
+    radius_tolerance: float = 0.4
+
+
+@dataclass
+class Tracks2D:
+    """2D tracks of one camera.
+
+    Attributes
+    ----------
+    uv : (F, P, 2) centres, px; NaN where the pin was not seen (never filled in).
+    cov : (F, P, 2, 2) centre covariances, px^2 (NaN where not seen).
+    flags : (F, P) bit field (MISSED, AMBIGUOUS, REJECTED, LOST).
+    quality : (F,) structured array, one record per frame (QUALITY_DTYPE).
+    radius_px, polarity : the pin model used.
+    lost : list of ``(pin, last_seen_frame)`` for pins never seen again.
+    name : the source (file name) for messages.
+    """
+
+    uv: np.ndarray
+    cov: np.ndarray
+    flags: np.ndarray
+    quality: np.ndarray
+    radius_px: float
+    polarity: str
+    lost: list[tuple[int, int]] = field(default_factory=list)
+    name: str = "camera"
+
+    @property
+    def n_frames(self) -> int:
+        return self.uv.shape[0]
+
+    @property
+    def n_pins(self) -> int:
+        return self.uv.shape[1]
+
+    def reversed_ids(self) -> "Tracks2D":
+        """The same tracks with the pin order reversed (ID i becomes P-1-i)."""
+        return Tracks2D(self.uv[:, ::-1].copy(), self.cov[:, ::-1].copy(),
+                        self.flags[:, ::-1].copy(), self.quality, self.radius_px, self.polarity,
+                        [(self.n_pins - 1 - p, f) for p, f in self.lost], self.name)
+
+
+def _select_row(det: Detections, n: int) -> Detections:
+    """From a first-frame detection list, keep the n pins: similar size and contrast, and
+    lying along one smooth curve (the edge), robust to a few spurious blobs."""
+    if len(det) <= n:
+        return det
+    order = np.argsort(-np.abs(det.amplitude))
+    top = order[:n]
+    r_ref = np.median(det.radius[top])
+    a_ref = np.median(np.abs(det.amplitude[top]))
+    keep = (np.abs(det.radius / r_ref - 1) < 0.35) & (np.abs(det.amplitude) > 0.4 * a_ref)
+    det = det.subset(keep)
+    if len(det) <= n:
+        return det
+    # Robust quadratic along the principal axis: pins lie on a smooth edge curve.
+    uv = det.uv
+    c = uv.mean(0)
+    _, _, vt = np.linalg.svd(uv - c)
+    s, t = (uv - c) @ vt[0], (uv - c) @ vt[1]
+    best = None
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        idx = rng.choice(len(uv), 3, replace=False)
+        try:
+            coef = np.polyfit(s[idx], t[idx], 2)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        d = np.abs(np.polyval(coef, s) - t)
+        score = np.sort(d)[n - 1]
+        if best is None or score < best[0]:
+            best = (score, d)
+    d = best[1]
+    chosen = np.argsort(d)[:n]
+    return det.subset(np.isin(np.arange(len(det)), chosen))
+
+
+class PinTracker:
+    """Tracks ``n_pins`` pins through the frames of one camera.
+
+    Parameters
+    ----------
+    n_pins : pins the experiment declares.
+    detector : detector settings (radius and polarity estimated in the first frame if unset).
+    config : tracker settings.
+    name : the source's name (file), used in messages.
+    roi : optional (x0, y0, x1, y1) for the first frame's search; the whole image otherwise.
+    """
+
+    def __init__(self, n_pins: int, detector: DetectorConfig = DetectorConfig(),
+                 config: TrackerConfig = TrackerConfig(), name: str = "camera",
+                 roi: tuple[int, int, int, int] | None = None) -> None:
+        self.n_pins = int(n_pins)
+        self.detector = detector
+        self.config = config
+        self.name = name
+        self.roi0 = roi
+
+    # ---------------------------------------------------------------- first frame
+    def start(self, image: np.ndarray, frame: int = 0) -> None:
+        """Detect the pins in the first frame and give them IDs by their order along the edge
+        (increasing image column, or row for a vertical edge)."""
+        image = np.asarray(image, np.float32)
+        r, pol = self.detector.radius_px, self.detector.polarity
+        if r is None or pol == "auto":
+            r_est, pol_est = estimate_radius(image, pol, self.roi0)
+            r = r or r_est
+            pol = pol_est if pol == "auto" else pol
+        self.radius, self.polarity = float(r), pol
+        self.cfg_det = DetectorConfig(radius_px=self.radius, polarity=pol,
+                                      k_sigma=self.detector.k_sigma, model=self.detector.model,
+                                      iterations=self.detector.iterations)
+        det = detect(image, self.cfg_det, roi=self.roi0)
+        det = _select_row(det, self.n_pins)
+        if len(det) < self.n_pins:
+            raise InputError(f"{self.name}: frame {frame}: found {len(det)} pins, the experiment "
+                             f"declares {self.n_pins} (all pins must be visible in the first "
+                             "frame; check the lighting, the region of interest or the file)")
+        uv = det.uv
+        c = uv.mean(0)
+        _, _, vt = np.linalg.svd(uv - c)
+        axis = vt[0]
+        if abs(axis[0]) >= abs(axis[1]):
+            axis = axis * np.sign(axis[0])
+        else:
+            axis = axis * np.sign(axis[1])
+        order = np.argsort((uv - c) @ axis)
+        det = det.subset(order)
+        self.pos = det.uv.copy()
+        self.vel = np.zeros_like(self.pos)
+        self.gap = np.zeros(self.n_pins, int)
+        self.ref_radius = det.radius.copy()
+        self.ref_amp = np.abs(det.amplitude).copy()
+        sub = image
+        self.noise = noise_level(bandpass(sub, self.radius))
+        self.frames_done = 0
+        self._first = det
+
+    # ---------------------------------------------------------------- one frame
+    def _roi(self, pred: np.ndarray, gate: np.ndarray, shape: tuple[int, int]
+             ) -> tuple[int, int, int, int]:
+        m = self.config.roi_margin_px + gate.max() + 3 * self.radius
+        x0 = int(np.floor(pred[:, 0].min() - m))
+        y0 = int(np.floor(pred[:, 1].min() - m))
+        x1 = int(np.ceil(pred[:, 0].max() + m)) + 1
+        y1 = int(np.ceil(pred[:, 1].max() + m)) + 1
+        h, w = shape
+        return max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+
+    def _gates(self, pred: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        gate = cfg.gate_px + cfg.gate_growth_px * (self.gap + 1) + np.linalg.norm(self.vel, axis=1)
+        # Never beyond 0.45 of the distance to a neighbour: no track can reach the next pin.
+        d = np.full(self.n_pins, np.inf)
+        if self.n_pins > 1:
+            nb = np.linalg.norm(np.diff(pred, axis=0), axis=1)
+            d[:-1] = np.minimum(d[:-1], nb)
+            d[1:] = np.minimum(d[1:], nb)
+        return np.minimum(gate, 0.45 * d)
+
+    def step(self, image: np.ndarray, frame: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.void]:
+        """Track one frame: returns uv (P, 2), cov (P, 2, 2), flags (P,), quality record."""
+        image = np.asarray(image, np.float32)
+        P = self.n_pins
+        pred = self.pos + self.vel * (self.gap + 1)[:, None]
+        gate = self._gates(pred)
+        roi = self._roi(pred, gate, image.shape)
+        det = detect(image, self.cfg_det, roi=roi, noise=self.noise, near=pred, near_radius=gate)
+        flags = np.zeros(P, np.uint8)
+        uv = np.full((P, 2), np.nan)
+        cov = np.full((P, 2, 2), np.nan)
+        n_rej = 0
+        if len(det):
+            D = np.linalg.norm(pred[:, None, :] - det.uv[None, :, :], axis=2)
+            # Shape and contrast plausibility per (track, detection).
+            rr = det.radius[None, :] / self.ref_radius[:, None]
+            aa = np.abs(det.amplitude)[None, :] / self.ref_amp[:, None]
+            plausible = (np.abs(rr - 1) < self.config.radius_tolerance) & (aa > 0.35) & (aa < 3)
+            within = D <= gate[:, None]
+            n_rej = int(((within & ~plausible).any(0) & ~(within & plausible).any(0)).sum())
+            flags[(within & ~plausible).any(1) & ~(within & plausible).any(1)] |= REJECTED
+            ok = within & plausible
+            big = 1e6
+            C = np.where(ok, D, big)
+            rows, cols = linear_sum_assignment(C)
+            sel = C[rows, cols] < big
+            rows, cols = rows[sel], cols[sel]
+            # Competition: another plausible detection almost as close -> ambiguous.
+            for r_, c_ in zip(rows, cols):
+                others = np.where(ok[r_] & (np.arange(len(det)) != c_))[0]
+                if len(others) and D[r_, others].min() < 1.5 * D[r_, c_] + 1.0:
+                    flags[r_] |= AMBIGUOUS
+            # Order along the edge: consecutive assigned pins must keep their order.
+            assigned = dict(zip(rows.tolist(), cols.tolist()))
+            ids = sorted(assigned)
+            for a, b in zip(ids[:-1], ids[1:]):
+                e = pred[b] - pred[a]
+                if np.dot(det.uv[assigned[b]] - det.uv[assigned[a]], e) <= 0:
+                    flags[a] |= AMBIGUOUS
+                    flags[b] |= AMBIGUOUS
+                    assigned[a] = assigned[b] = -1
+            for r_, c_ in assigned.items():
+                if c_ < 0:
+                    continue
+                uv[r_] = det.uv[c_]
+                cov[r_] = det.cov[c_]
+        seen = np.isfinite(uv[:, 0])
+        innov = np.linalg.norm(uv[seen] - pred[seen], axis=1)
+        a = self.config.velocity_smoothing
+        newvel = (uv[seen] - self.pos[seen]) / (self.gap[seen] + 1)[:, None]
+        self.vel[seen] = a * newvel + (1 - a) * self.vel[seen]
+        self.pos[seen] = uv[seen]
+        self.gap[seen] = 0
+        self.gap[~seen] += 1
+        flags[~seen] |= MISSED
+        flags[self.gap > self.config.max_gap] |= LOST
+        if frame % 25 == 0:  # lighting drifts slowly: refresh the noise level now and then
+            x0, y0, x1, y1 = roi
+            self.noise = noise_level(bandpass(image[y0:y1, x0:x1], self.radius))
+        q = np.zeros((), QUALITY_DTYPE)
+        q["frame"], q["n_detections"], q["n_tracked"] = frame, len(det), int(seen.sum())
+        q["n_missed"] = int((~seen).sum())
+        q["n_ambiguous"] = int(((flags & AMBIGUOUS) > 0).sum())
+        q["n_rejected"] = n_rej
+        q["max_innovation_px"] = float(innov.max()) if len(innov) else np.nan
+        q["noise"] = self.noise
+        q["roi_x0"], q["roi_y0"], q["roi_x1"], q["roi_y1"] = roi
+        return uv, cov, flags, q
+
+    # ---------------------------------------------------------------- whole sequence
+    def run(self, frames: Iterable[np.ndarray], n_frames: int | None = None,
+            progress=None) -> Tracks2D:
+        """Track a whole sequence (the first frame starts the tracks)."""
+        uvs, covs, flgs, qs = [], [], [], []
+        it = iter(frames)
+        for f, img in enumerate(progress(it, total=n_frames) if progress else it):
+            if n_frames is not None and f >= n_frames:
+                break
+            if f == 0:
+                self.start(img, 0)
+                det = self._first
+                q = np.zeros((), QUALITY_DTYPE)
+                q["frame"], q["n_detections"], q["n_tracked"] = 0, len(det), self.n_pins
+                q["noise"] = self.noise
+                h, w = np.asarray(img).shape[:2]
+                q["roi_x1"], q["roi_y1"] = w, h
+                q["max_innovation_px"] = 0.0
+                uvs.append(det.uv.copy())
+                covs.append(det.cov.copy())
+                flgs.append(np.zeros(self.n_pins, np.uint8))
+                qs.append(q)
+                continue
+            uv, cov, fl, q = self.step(img, f)
+            uvs.append(uv)
+            covs.append(cov)
+            flgs.append(fl)
+            qs.append(q)
+        if not uvs:
+            raise InputError(f"{self.name}: no frames")
+        flags = np.stack(flgs)
+        lost = []
+        for p in range(self.n_pins):
+            seen = np.where((flags[:, p] & MISSED) == 0)[0]
+            last = int(seen.max())
+            if len(flags) - 1 - last > self.config.max_gap:
+                lost.append((p, last))
+        return Tracks2D(np.stack(uvs), np.stack(covs), flags, np.array(qs, QUALITY_DTYPE),
+                        self.radius, self.polarity, lost, self.name)
+
+
+def track_frames(frames: Iterable[np.ndarray], n_pins: int, *, n_frames: int | None = None,
+                 detector: DetectorConfig = DetectorConfig(),
+                 config: TrackerConfig = TrackerConfig(), name: str = "camera",
+                 roi: tuple[int, int, int, int] | None = None, progress=None) -> Tracks2D:
+    """Track ``n_pins`` pins through a sequence of (H, W) grayscale frames.
+
+    Returns
+    -------
+    Tracks2D with IDs by order along the edge in the first frame.
+    """
+    return PinTracker(n_pins, detector, config, name, roi).run(frames, n_frames, progress)
