@@ -1,0 +1,96 @@
+"""The truth's data contract: what the renderer and the dataset writer need per frame.
+
+:func:`data_synth.truth.simulate` (the FE truth) and :func:`data_synth.kinematic.kinematic_truth`
+(an analytic stand-in for tests and benchmarks) both return a :class:`Truth`. The writer
+only reads the attributes below, so any object carrying them works.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from softscope.errors import InputError
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth per frame, in the specimen (world) frame.
+
+    Parameters
+    ----------
+    times : (F,) s, the frame times of the left camera.
+    points : (F, N, 3) mm, deformed surface vertices.
+    triangles : (M, 3) int, the surface triangles (any orientation: the writer orients them
+        outward from ``X_ref``).
+    X_ref : (N, 3) mm, reference (material) positions of the surface vertices.
+    pins : (F, P, 3) mm, pin centres (material points on the surface).
+    pin_normals : (F, P, 3), outward unit surface normals at the pins.
+    lift_mm : (F,) mm, the lift the rig really applied (it moves the pusher / the lifted
+        clamp in the renders); ``None``: the scene's reported load history.
+    params : the material and model parameters used (name -> value).
+    effects : the concealed effects that were on (name -> magnitude).
+    model : ``"fem"`` or ``"kinematic"``.
+    """
+
+    times: np.ndarray
+    points: np.ndarray
+    triangles: np.ndarray
+    X_ref: np.ndarray
+    pins: np.ndarray
+    pin_normals: np.ndarray
+    lift_mm: np.ndarray | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+    effects: dict[str, float] = field(default_factory=dict)
+    model: str = "fem"
+
+    def check(self) -> "Truth":
+        """Raise :class:`InputError` if the shapes disagree."""
+        F = len(np.asarray(self.times))
+        pts = np.asarray(self.points)
+        N = len(np.asarray(self.X_ref))
+        P = np.asarray(self.pins).shape[1] if np.asarray(self.pins).ndim == 3 else -1
+        problems = []
+        if pts.shape != (F, N, 3):
+            problems.append(f"points {pts.shape} != (F={F}, N={N}, 3)")
+        if np.asarray(self.pins).shape != (F, P, 3):
+            problems.append(f"pins {np.asarray(self.pins).shape} != (F={F}, P, 3)")
+        if np.asarray(self.pin_normals).shape != np.asarray(self.pins).shape:
+            problems.append(f"pin_normals {np.asarray(self.pin_normals).shape} != pins")
+        tri = np.asarray(self.triangles)
+        if tri.ndim != 2 or tri.shape[1] != 3 or (tri.size and (tri.min() < 0
+                                                                or tri.max() >= N)):
+            problems.append(f"triangles {tri.shape} must be (M, 3) indices into {N} vertices")
+        if self.lift_mm is not None and np.asarray(self.lift_mm).shape != (F,):
+            problems.append(f"lift_mm {np.asarray(self.lift_mm).shape} != (F={F},)")
+        if problems:
+            raise InputError("truth: " + "; ".join(problems))
+        return self
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float | None]:
+        """State at time ``t`` (s), linear in time between frames, held beyond the ends.
+
+        Returns
+        -------
+        points (N, 3), pins (P, 3), pin_normals (P, 3) (renormalised), lift (mm or None).
+        """
+        times = np.asarray(self.times, float)
+        if len(times) == 1 or t <= times[0]:
+            i, a = 0, 0.0
+        elif t >= times[-1]:
+            i, a = len(times) - 2, 1.0
+        else:
+            i = int(np.searchsorted(times, t, side="right") - 1)
+            a = (t - times[i]) / (times[i + 1] - times[i])
+        j = min(i + 1, len(times) - 1)
+
+        def lerp(x: np.ndarray) -> np.ndarray:
+            x = np.asarray(x)
+            return (1 - a) * x[i] + a * x[j]
+
+        n = lerp(self.pin_normals)
+        n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+        lift = None if self.lift_mm is None else float(lerp(self.lift_mm))
+        return lerp(self.points), lerp(self.pins), n, lift
