@@ -24,6 +24,7 @@ import numpy as np
 from scipy.special import erfc
 
 _SQRT_PI = float(np.sqrt(np.pi))
+ROBUST = True
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,9 @@ class DetectorConfig:
     k_sigma : seed threshold in units of the band-passed image's noise.
     model : ``"disc"`` (blurred elliptical disc, default) or ``"gaussian"``.
     iterations : Levenberg-Marquardt iterations.
+    model_sigma_px : floor added (in quadrature) to every centre's standard deviation: what
+        the model cannot know (rendering/sensor sampling, print quality of the pins). 0.015 px
+        is what noise-free renders at 6x6 supersampling show.
     """
 
     radius_px: float | None = None
@@ -79,6 +83,7 @@ class DetectorConfig:
     k_sigma: float = 8.0
     model: str = "disc"
     iterations: int = 12
+    model_sigma_px: float = 0.015
 
 
 # --------------------------------------------------------------------------- seeds
@@ -107,7 +112,7 @@ def find_seeds(response: np.ndarray, radius_px: float, threshold: float,
     import cv2
 
     r = sign * response
-    k = 2 * max(1, int(round(radius_px))) + 1
+    k = max(3, 2 * int(round(0.75 * radius_px)) + 1)
     dil = cv2.dilate(r, np.ones((k, k), np.uint8))
     mask = (r >= dil) & (r > threshold)
     rows, cols = np.nonzero(mask)
@@ -118,7 +123,7 @@ def find_seeds(response: np.ndarray, radius_px: float, threshold: float,
     keep = np.ones(len(uv), bool)
     for i in range(len(uv)):
         if keep[i]:
-            close = np.abs(uv[i + 1:] - uv[i]).max(1) < k
+            close = np.abs(uv[i + 1:] - uv[i]).max(1) <= 1.5
             keep[i + 1:][close] = False
     return uv[keep].astype(float), vals[order][keep]
 
@@ -179,7 +184,8 @@ def _patches(image: np.ndarray, centres: np.ndarray, half: int) -> tuple[np.ndar
 
 
 def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: str = "bright",
-             model: str = "disc", iterations: int = 12) -> Detections:
+             model: str = "disc", iterations: int = 12, model_sigma_px: float = 0.0
+             ) -> Detections:
     """Fit the pin model around each seed (batched Levenberg-Marquardt).
 
     Parameters
@@ -198,7 +204,8 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     n = len(seeds)
     if n == 0:
         return Detections.empty()
-    half = int(np.ceil(2.2 * radius_px + 2))
+    # Small patches: neighbouring pins (a few radii away) must stay outside.
+    half = int(np.ceil(1.8 * radius_px + 2))
     h, w = image.shape
     if h < 2 * half + 1 or w < 2 * half + 1:
         return Detections.empty()
@@ -234,7 +241,7 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     theta[:, 2], theta[:, 3], theta[:, 4] = A0, 0.0, A0
     theta[:, 5], theta[:, 6] = a, b
     if not gauss:
-        theta[:, 7] = np.log(max(2.0, 1.2 * r_init))
+        theta[:, 7] = np.log(1.0)  # 1 / (sqrt(2) sigma_edge), sigma_edge ~ 0.7 px
     ig = npar - 2  # index of the background gradient
     Xs, Ys = X / half, Y / half
 
@@ -242,28 +249,37 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
         dx = X[None, :] - th[:, 0:1]
         dy = Y[None, :] - th[:, 1:2]
         A11, A12, A22 = th[:, 2:3], th[:, 3:4], th[:, 4:5]
-        q = A11 * dx * dx + 2 * A12 * dx * dy + A22 * dy * dy
-        q = np.maximum(q, 1e-12)
+        gx = A11 * dx + A12 * dy
+        gy = A12 * dx + A22 * dy
+        q = dx * gx + dy * gy
         aa, bb = th[:, 5:6], th[:, 6:7]
         J = np.empty(th.shape[:1] + (m, npar))
+        # dq/dtheta and (for the disc) dgx, dgy/dtheta for cx cy A11 A12 A22
+        dq = (-2 * gx, -2 * gy, dx * dx, 2 * dx * dy, dy * dy)
         if gauss:
-            S = np.exp(-0.5 * q)
-            dS_dq = -0.5 * S
+            S = np.exp(-0.5 * np.maximum(q, 0.0))
+            for i in range(5):
+                J[:, :, i] = aa * (-0.5 * S) * dq[i]
         else:
-            k = np.exp(th[:, 7:8])
-            rho = np.sqrt(q)
-            zz = k * (rho - 1.0)
+            # Blurred elliptical disc: the edge blur is isotropic in pixels, so the profile
+            # is a function of the (first-order) pixel distance to the ellipse,
+            # dist = (q - 1) / |grad q|, not of the normalised radius.
+            kap = np.exp(th[:, 7:8])
+            nrm = 2 * np.sqrt(gx * gx + gy * gy) + 1e-3
+            dist = (q - 1.0) / nrm
+            zz = np.clip(kap * dist, -6.0, 6.0)
+            live = np.abs(kap * dist) < 6.0
             S = 0.5 * erfc(zz)
-            g = np.exp(-zz * zz) / _SQRT_PI
-            dS_drho = -k * g
-            dS_dq = dS_drho / (2 * rho)
-            J[:, :, 7] = aa * (-g * zz)
-        # dq/dcx = -2 (A11 dx + A12 dy)
-        J[:, :, 0] = aa * dS_dq * (-2 * (A11 * dx + A12 * dy))
-        J[:, :, 1] = aa * dS_dq * (-2 * (A12 * dx + A22 * dy))
-        J[:, :, 2] = aa * dS_dq * dx * dx
-        J[:, :, 3] = aa * dS_dq * 2 * dx * dy
-        J[:, :, 4] = aa * dS_dq * dy * dy
+            gz = np.where(live, np.exp(-zz * zz) / _SQRT_PI, 0.0)
+            dS_ddist = -kap * gz
+            zero = np.zeros_like(dx)
+            dgx = (-A11 + zero, -A12 + zero, dx, dy, zero)
+            dgy = (-A12 + zero, -A22 + zero, zero, dx, dy)
+            inv_n = 1.0 / nrm
+            for i in range(5):
+                dn = 4 * (gx * dgx[i] + gy * dgy[i]) * inv_n  # d|grad q| (= d nrm)
+                J[:, :, i] = aa * dS_ddist * (dq[i] * inv_n - dist * dn * inv_n)
+            J[:, :, 7] = aa * (-gz * zz)
         J[:, :, 5] = S
         J[:, :, 6] = 1.0
         J[:, :, ig] = Xs
@@ -273,10 +289,17 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     lam = np.full(n, 1e-2)
     F, J = model_and_jac(theta)
     res = Z - F
-    cost = (res * res).sum(1)
+    Wt = np.ones_like(Z)          # robust (Cauchy) pixel weights, from iteration 3 on
+    cost = (Wt * res * res).sum(1)
     eye = np.eye(npar)[None]
-    for _ in range(iterations):
-        Jt = J.transpose(0, 2, 1)
+    for it in range(iterations):
+        if it >= 3 and ROBUST:
+            # Clutter in the patch (a clamp edge, the specimen's edge, a neighbour) must
+            # not pull the centre: down-weight pixels the model cannot explain.
+            sig = 1.4826 * np.median(np.abs(res), 1, keepdims=True) + 1e-3
+            Wt = 1.0 / (1.0 + (res / (4.0 * sig)) ** 2)
+            cost = (Wt * res * res).sum(1)
+        Jt = (J * Wt[..., None]).transpose(0, 2, 1)
         JtJ = Jt @ J
         Jtr = (Jt @ res[..., None])[..., 0]
         D = np.einsum("nii->ni", JtJ) + 1e-12
@@ -297,16 +320,16 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
               (np.abs(trial[:, 0]) > half) | (np.abs(trial[:, 1]) > half)
         F2, J2 = model_and_jac(np.where(bad[:, None], theta, trial))
         res2 = Z - F2
-        cost2 = (res2 * res2).sum(1)
+        cost2 = (Wt * res2 * res2).sum(1)
         better = (cost2 < cost) & ~bad
         theta[better] = trial[better]
         res[better], J[better], cost[better] = res2[better], J2[better], cost2[better]
         lam = np.where(better, lam * 0.3, lam * 10.0)
         lam = np.clip(lam, 1e-7, 1e7)
-        if np.all(np.abs(step[:, :2]) < 2e-3):
+        if it >= 4 and np.all(np.abs(step[:, :2]) < 2e-3):
             break
-    JtJ = J.transpose(0, 2, 1) @ J
-    s2 = cost / max(m - npar, 1)
+    JtJ = (J * Wt[..., None]).transpose(0, 2, 1) @ J
+    s2 = cost / np.maximum(Wt.sum(1) - npar, 1)
     try:
         cov_full = np.linalg.inv(JtJ) * s2[:, None, None]
     except np.linalg.LinAlgError:
@@ -317,12 +340,20 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
             except np.linalg.LinAlgError:
                 pass
     cov = cov_full[:, :2, :2]
+    # Thin ellipses (a pin seen at a grazing angle) are fitted less reliably than the
+    # noise alone says (partial self-occlusion, sub-pixel minor axis): inflate.
+    ev = np.linalg.eigvalsh(np.stack([np.stack([theta[:, 2], theta[:, 3]], -1),
+                                      np.stack([theta[:, 3], theta[:, 4]], -1)], -2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.clip(ev[:, 0], 1e-12, None) / np.clip(ev[:, 1], 1e-12, None))
+    extra = model_sigma_px ** 2 + (0.1 * np.clip(0.5 / ratio - 1.0, 0.0, 5.0)) ** 2
+    cov = cov + extra[:, None, None] * np.eye(2)[None]
     detA = theta[:, 2] * theta[:, 4] - theta[:, 3] ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
         radius = 1.0 / np.sqrt(np.sqrt(np.maximum(detA, 1e-30)))
         if gauss:
             radius = 2.0 * radius  # report ~ the visible radius (2 sigma)
-    rms = np.sqrt(cost / m)
+    rms = np.sqrt(cost / Wt.sum(1))
     amp = theta[:, 5]
     ok = (amp > 0) & np.isfinite(cov).all((1, 2)) & (detA > 0) & \
         (np.abs(theta[:, 0]) < half - 1) & (np.abs(theta[:, 1]) < half - 1) & \
@@ -376,7 +407,8 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         seeds = seeds[(d <= rad[None, :] + 1.5).any(1)]
         if len(seeds) == 0:
             return Detections.empty()
-    det = fit_pins(image, seeds, radius, pol, config.model, config.iterations)
+    det = fit_pins(image, seeds, radius, pol, config.model, config.iterations,
+                   config.model_sigma_px)
     det = det.subset(det.ok)
     # Two seeds may converge on one pin: keep one.
     if len(det) > 1:

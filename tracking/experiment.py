@@ -160,6 +160,30 @@ def load_experiment(path: str | Path) -> ExperimentInfo:
     length = _find(doc, "specimen.length_mm", "geometry.length_mm", "length_mm")
     width = _find(doc, "specimen.width_mm", "geometry.width_mm", "width_mm")
     clamp_x = _find(doc, "clamps.x_mm", "clamp_x_mm", "boundary.clamp_x_mm")
+    act_x = _find(doc, "actuator.x_mm", "pusher.x_mm", "load.x_mm")
+    bcs = doc.get("boundary_conditions")
+    if clamp_x is None and isinstance(bcs, list):
+        # data_synth's layout: [[boundary_conditions]] type = "clamp" | "pusher", with
+        # x_min_mm/x_max_mm, motion = "fixed" | "lift"; the span side of a fixed clamp is
+        # where the free specimen starts.
+        pushers = [b for b in bcs if isinstance(b, dict) and b.get("type") == "pusher"]
+        clamps = [b for b in bcs if isinstance(b, dict) and b.get("type") == "clamp"]
+        lifted = [c for c in clamps if c.get("motion") == "lift"]
+        if act_x is None and pushers:
+            act_x = float(pushers[0].get("center_x_mm"))
+        if act_x is None and lifted:
+            act_x = float(0.5 * (lifted[0]["x_min_mm"] + lifted[0]["x_max_mm"]))
+        centre = act_x if act_x is not None else (float(length) / 2 if length else None)
+        clamp_x = []
+        for c in clamps:
+            if c.get("motion", "fixed") != "fixed":
+                continue
+            try:
+                lo, hi = float(c["x_min_mm"]), float(c["x_max_mm"])
+            except (KeyError, TypeError, ValueError):
+                raise InputError(f"{src}: a clamp in boundary_conditions lacks numeric "
+                                 "x_min_mm / x_max_mm") from None
+            clamp_x.append(hi if centre is None or hi <= centre else lo)
     if clamp_x is None:
         clamps = _find(doc, "clamps")
         if isinstance(clamps, list):
@@ -170,7 +194,6 @@ def load_experiment(path: str | Path) -> ExperimentInfo:
     if clamp_x is None and length is not None:
         bc = str(_find(doc, "boundary.type", "boundary_conditions.type", "support") or "")
         clamp_x = [0.0, float(length)] if ("both" in bc or not bc) else [0.0]
-    act_x = _find(doc, "actuator.x_mm", "pusher.x_mm", "load.x_mm")
     if act_x is None and length is not None and clamp_x is not None and len(clamp_x) == 2:
         act_x = float(length) / 2
     act_dir = _find(doc, "actuator.direction", "pusher.direction", "load.direction")

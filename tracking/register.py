@@ -235,7 +235,7 @@ def register_clamped(Y: np.ndarray, info: ExperimentInfo, camera_centres: np.nda
         raise ComputationError(f"the actuator moved the pins next to it by only {travel:.3f} "
                                "mm: too little to fix the roll about the pin row")
     # Clamp zones: pins nearest each clamp on the span side.
-    zp = zone_pins or max(3, P // 4)
+    zp = zone_pins or max(5, P // 4)
     zones = []
     span_mid = info.actuator_x
     for xc in info.clamp_x:
@@ -251,31 +251,50 @@ def register_clamped(Y: np.ndarray, info: ExperimentInfo, camera_centres: np.nda
     if not zones:
         raise InputError(f"{info.source}: fewer than 3 pins beside every clamp; the clamp "
                          "condition cannot fix the frame")
-    w_act = travel * np.sqrt(max(n_moving, 1))
+    # The clamp condition holds in every frame, not only in frame 0: use every frame in
+    # which a zone's pins were all seen (its polynomial is eliminated frame by frame), so
+    # the frame is fixed from many independent views of the same clamps.
+    # Frames near rest only (actuator pins within 25 % of the travel from the reference):
+    # there the pins face the cameras as in calibration-quality views; at peak load the
+    # pins beside the clamps are steeply tilted and their image centres less certain.
+    lift = np.linalg.norm(Yr[:, act] - Yr[ref_frame, act][None], axis=2).max(1)
+    near_rest = np.isfinite(lift) & (lift <= 0.25 * travel)
+    near_rest[ref_frame] = True
+    zone_frames = []
+    for idx, *_ in zones:
+        fr = np.where(np.isfinite(Yr[:, idx]).all((1, 2)) & near_rest)[0]
+        zone_frames.append(fr)
+    n_zone_rows = sum(3 * len(z[0]) * len(fr) for z, fr in zip(zones, zone_frames))
+    w_act = travel * np.sqrt(max(n_moving, 1)) * np.sqrt(
+        max(1.0, n_zone_rows / max(1, sum(3 * len(z[0]) for z in zones))))
 
     def residual(p: np.ndarray) -> np.ndarray:
         R = rodrigues(p[:3]) @ R0
         t = t0 + p[3:]
-        U = Y0 @ R.T + t - Xs
         out = []
-        for idx, Px, Pyz, side in zones:
-            u = U[idx]
-            out += [Px @ u[:, 0], Pyz @ u[:, 1], Pyz @ u[:, 2]]
+        for (idx, Px, Pyz, side), fr in zip(zones, zone_frames):
+            U = Yr[fr][:, idx] @ R.T + t - Xs[idx][None]     # (F_z, n, 3)
+            out += [(Px @ U[:, :, 0].T).ravel(), (Pyz @ U[:, :, 1].T).ravel(),
+                    (Pyz @ U[:, :, 2].T).ravel()]
         d = R @ d_cal
-        out.append(w_act * (d - info.actuator_direction)[:])
+        out.append(w_act * (d - info.actuator_direction))
         return np.concatenate(out)
 
     sol = least_squares(residual, np.zeros(6), method="lm", xtol=1e-12, ftol=1e-12)
     R = rodrigues(sol.x[:3]) @ R0
     t = t0 + sol.x[3:]
     r = residual(sol.x)
-    n_zone = sum(3 * len(z[0]) for z in zones)
-    zone_rms = float(np.sqrt(np.mean(r[:n_zone] ** 2)))
+    n_zone = n_zone_rows
+    # RMS of the clamp-zone residual, corrected for the eliminated polynomial terms.
+    dof_zone = sum(len(fr) * (3 * len(z[0]) - (np.trace(np.eye(len(z[0])) - z[1])
+                                                + 2 * np.trace(np.eye(len(z[0])) - z[2])))
+                   for z, fr in zip(zones, zone_frames))
+    zone_rms = float(np.sqrt(np.sum(r[:n_zone] ** 2) / max(dof_zone - 5, 1)))
     ang = float(np.degrees(np.arccos(np.clip((R @ d_cal) @ info.actuator_direction, -1, 1))))
     Z0 = Y0 @ R.T + t
-    dof = n_zone - sum(z[1].shape[0] - np.trace(z[1]) + 2 * (z[2].shape[0] - np.trace(z[2]))
-                       for z in zones) - 6 + 3
-    zone_desc = ", ".join(f"x={xc:g} mm ({len(z[0])} pins)" for xc, z in zip(info.clamp_x, zones))
+    dof = dof_zone - 5
+    zone_desc = ", ".join(f"x={xc:g} mm ({len(z[0])} pins, {len(fr)} frames)"
+                          for xc, z, fr in zip(info.clamp_x, zones, zone_frames))
     desc = (f"clamps at {zone_desc}: zero displacement and slope at the clamp; roll from the "
             f"actuator's direction of motion at x={info.actuator_x:g} mm "
             f"({travel:.1f} mm travel); x = 0 end from the cameras' side")

@@ -18,6 +18,7 @@ IDs are the pins' order along the edge in the first frame (see :meth:`PinTracker
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Iterable
 
@@ -64,7 +65,8 @@ class TrackerConfig:
     max_gap : frames a pin may go unseen before it is reported lost.
     roi_margin_px : margin of the region of interest around the predictions.
     velocity_smoothing : weight of the newest velocity estimate (0..1).
-    radius_tolerance : accepted relative deviation of a detection's radius from the pin's.
+    radius_tolerance : a detection's radius may differ from the pin's last accepted radius
+        by the factor ``1 + radius_tolerance`` either way (a partly hidden pin looks smaller).
     """
 
     gate_px: float = 10.0
@@ -72,7 +74,7 @@ class TrackerConfig:
     max_gap: int = 30
     roi_margin_px: float = 25.0
     velocity_smoothing: float = 0.6
-    radius_tolerance: float = 0.4
+    radius_tolerance: float = 0.8
 
 
 @dataclass
@@ -181,11 +183,17 @@ class PinTracker:
             r = r or r_est
             pol = pol_est if pol == "auto" else pol
         self.radius, self.polarity = float(r), pol
-        self.cfg_det = DetectorConfig(radius_px=self.radius, polarity=pol,
-                                      k_sigma=self.detector.k_sigma, model=self.detector.model,
-                                      iterations=self.detector.iterations)
+        self.cfg_det = dataclasses.replace(self.detector, radius_px=self.radius, polarity=pol)
         det = detect(image, self.cfg_det, roi=self.roi0)
         det = _select_row(det, self.n_pins)
+        if len(det) == self.n_pins and self.detector.radius_px is None:
+            # The blob-scale estimate may have been pulled by rig features: re-detect at
+            # the selected pins' own fitted radius.
+            r_pins = float(np.median(det.radius))
+            if abs(r_pins / self.radius - 1) > 0.1:
+                self.radius = r_pins
+                self.cfg_det = dataclasses.replace(self.cfg_det, radius_px=r_pins)
+                det = _select_row(detect(image, self.cfg_det, roi=self.roi0), self.n_pins)
         if len(det) < self.n_pins:
             raise InputError(f"{self.name}: frame {frame}: found {len(det)} pins, the experiment "
                              f"declares {self.n_pins} (all pins must be visible in the first "
@@ -221,40 +229,77 @@ class PinTracker:
         h, w = shape
         return max(0, x0), max(0, y0), min(w, x1), min(h, y1)
 
-    def _gates(self, pred: np.ndarray) -> np.ndarray:
+    def _gates(self, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(wide, tight) gates per track, px: the wide one finds candidates, the tight one
+        (never beyond 0.45 of the distance to a neighbour) accepts them."""
         cfg = self.config
-        gate = cfg.gate_px + cfg.gate_growth_px * (self.gap + 1) + np.linalg.norm(self.vel, axis=1)
-        # Never beyond 0.45 of the distance to a neighbour: no track can reach the next pin.
+        base = cfg.gate_px + cfg.gate_growth_px * self.gap
+        wide = base + np.linalg.norm(self.vel, axis=1) + 2 * cfg.gate_px
         d = np.full(self.n_pins, np.inf)
         if self.n_pins > 1:
             nb = np.linalg.norm(np.diff(pred, axis=0), axis=1)
             d[:-1] = np.minimum(d[:-1], nb)
             d[1:] = np.minimum(d[1:], nb)
-        return np.minimum(gate, 0.45 * d)
+        return wide, np.minimum(base, 0.45 * d)
 
     def step(self, image: np.ndarray, frame: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.void]:
-        """Track one frame: returns uv (P, 2), cov (P, 2, 2), flags (P,), quality record."""
+        """Track one frame: returns uv (P, 2), cov (P, 2, 2), flags (P,), quality record.
+
+        Two passes: confident matches (mutual nearest, clearly closer than any rival) give
+        the innovation field along the edge, interpolated to every track (so a pin hidden
+        for a while, or one accelerating with its neighbours, is predicted from its
+        neighbours' motion); then one optimal assignment with tight gates.
+        """
         image = np.asarray(image, np.float32)
         P = self.n_pins
-        pred = self.pos + self.vel * (self.gap + 1)[:, None]
-        gate = self._gates(pred)
-        roi = self._roi(pred, gate, image.shape)
-        det = detect(image, self.cfg_det, roi=roi, noise=self.noise, near=pred, near_radius=gate)
+        pred = self.pos + self.vel
+        wide, _ = self._gates(pred)
+        roi = self._roi(pred, wide, image.shape)
+        det = detect(image, self.cfg_det, roi=roi, noise=self.noise, near=pred,
+                     near_radius=wide)
         flags = np.zeros(P, np.uint8)
         uv = np.full((P, 2), np.nan)
         cov = np.full((P, 2, 2), np.nan)
         n_rej = 0
         if len(det):
-            D = np.linalg.norm(pred[:, None, :] - det.uv[None, :, :], axis=2)
-            # Shape and contrast plausibility per (track, detection).
             rr = det.radius[None, :] / self.ref_radius[:, None]
             aa = np.abs(det.amplitude)[None, :] / self.ref_amp[:, None]
-            plausible = (np.abs(rr - 1) < self.config.radius_tolerance) & (aa > 0.35) & (aa < 3)
+            # Unseen for longer -> its last look is older: widen the tolerance with the gap.
+            tol = ((1 + self.config.radius_tolerance) * (1 + 0.25 * self.gap))[:, None]
+            plausible = (rr > 1 / tol) & (rr < tol) & (aa > 0.4 / tol) & (aa < 2.5 * tol)
+            D = np.linalg.norm(pred[:, None, :] - det.uv[None, :, :], axis=2)
+            # Pass 1: confident matches -> innovation field along the edge.
+            Dp = np.where(plausible, D, np.inf)
+            j1 = np.argmin(Dp, 1)
+            d1 = Dp[np.arange(P), j1]
+            conf = np.isfinite(d1) & (d1 < wide) & (np.argmin(Dp[:, j1], 0) == np.arange(P))
+            if Dp.shape[1] > 1:
+                d2 = np.partition(Dp, 1, axis=1)[:, 1]
+                conf &= d2 > 2.0 * d1 + 1.0
+            if Dp.shape[0] > 1:
+                col = Dp[:, j1]
+                t2 = np.partition(col, 1, axis=0)[1]
+                conf &= t2 > 2.0 * d1 + 1.0
+            idx = np.where(conf)[0]
+            if len(idx) >= 2:
+                inn = det.uv[j1[idx]] - pred[idx]
+                corr = np.stack([np.interp(np.arange(P), idx, inn[:, k]) for k in range(2)], 1)
+                pred = pred + corr
+            elif len(idx) == 1:
+                pred = pred + (det.uv[j1[idx[0]]] - pred[idx[0]])
+            _, gate = self._gates(pred)
+            # Pass 2: optimal assignment within tight gates around the corrected predictions.
+            D = np.linalg.norm(pred[:, None, :] - det.uv[None, :, :], axis=2)
             within = D <= gate[:, None]
             n_rej = int(((within & ~plausible).any(0) & ~(within & plausible).any(0)).sum())
             flags[(within & ~plausible).any(1) & ~(within & plausible).any(1)] |= REJECTED
             ok = within & plausible
+            # A detection confidently matched in pass 1 belongs to that track alone.
+            for i in idx:
+                keep_i = ok[i, j1[i]]
+                ok[:, j1[i]] = False
+                ok[i, j1[i]] = keep_i
             big = 1e6
             C = np.where(ok, D, big)
             rows, cols = linear_sum_assignment(C)
@@ -282,9 +327,22 @@ class PinTracker:
         seen = np.isfinite(uv[:, 0])
         innov = np.linalg.norm(uv[seen] - pred[seen], axis=1)
         a = self.config.velocity_smoothing
-        newvel = (uv[seen] - self.pos[seen]) / (self.gap[seen] + 1)[:, None]
+        newvel = uv[seen] - self.pos[seen]
         self.vel[seen] = a * newvel + (1 - a) * self.vel[seen]
+        # An unseen pin moves on with its neighbours: its position is the corrected
+        # prediction, its velocity the one interpolated from its seen neighbours.
+        si = np.where(seen)[0]
+        if len(si) >= 1 and (~seen).any():
+            for k in range(2):
+                self.vel[~seen, k] = np.interp(np.where(~seen)[0], si, self.vel[si, k])
         self.pos[seen] = uv[seen]
+        self.pos[~seen] = pred[~seen]
+        # The pin's look changes slowly as the surface turns (foreshortening, shading):
+        # compare each detection with the pin's last accepted one, not with frame 0.
+        if len(det):
+            jj = np.array([assigned.get(int(i), -1) for i in np.where(seen)[0]], int)
+            self.ref_radius[seen] = det.radius[jj]
+            self.ref_amp[seen] = np.abs(det.amplitude[jj])
         self.gap[seen] = 0
         self.gap[~seen] += 1
         flags[~seen] |= MISSED
