@@ -288,6 +288,9 @@ class _CameraCache:
     bow: float = 0.0        # margin (samples) per squared extent (samples^2) of a triangle
 
 
+_GRID_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
 def ideal_sample_grid(camera: Camera, supersample: int) -> tuple[np.ndarray, np.ndarray]:
     """Ideal normalised coordinates of every sub-pixel sample (exact inverse distortion).
 
@@ -299,11 +302,20 @@ def ideal_sample_grid(camera: Camera, supersample: int) -> tuple[np.ndarray, np.
     """
     s = int(supersample)
     W, H = camera.size
+    key = (camera.K.tobytes(), camera.dist.tobytes(), (W, H), s)
+    if key in _GRID_CACHE:
+        return _GRID_CACHE[key]
     xs = np.empty((H * s, W * s), np.float64)
     ys = np.empty((H * s, W * s), np.float64)
     _undistort_grid(np.ascontiguousarray(camera.K, dtype=np.float64),
                     np.ascontiguousarray(camera.dist, dtype=np.float64), W, H, s, xs, ys)
-    return xs.astype(np.float32), ys.astype(np.float32)
+    out = (xs.astype(np.float32), ys.astype(np.float32))
+    for a in out:
+        a.setflags(write=False)
+    if len(_GRID_CACHE) >= 4:
+        _GRID_CACHE.pop(next(iter(_GRID_CACHE)))
+    _GRID_CACHE[key] = out
+    return out
 
 
 def _value_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
@@ -405,23 +417,24 @@ class Renderer:
         L = np.asarray(st.light_dir, float)
         L = L / np.linalg.norm(L)
         light_cam = cam.R @ L
-        # background: rays through every sample hit the table plane z = z_mm
+        # Background: the table plane z = z_mm along the ray through each pixel centre. Its
+        # texture is smooth (features of many pixels), so one ray per pixel suffices; the
+        # value is replicated to the pixel's samples.
         bg = self.background
         W, H = cam.size
         C = cam.center
-        d = (xs[..., None] * cam.R[0] + ys[..., None] * cam.R[1] + cam.R[2]).astype(
-            np.float64)  # R^T (x, y, 1) without normalising: plane hit needs only ratios
+        xp = xs.reshape(H, s, W, s).mean(axis=(1, 3), dtype=np.float64)
+        yp = ys.reshape(H, s, W, s).mean(axis=(1, 3), dtype=np.float64)
+        d = xp[..., None] * cam.R[0] + yp[..., None] * cam.R[1] + cam.R[2]
         with np.errstate(divide="ignore", invalid="ignore"):
             tpar = (bg.z_mm - C[2]) / d[..., 2]
         hit = np.isfinite(tpar) & (tpar > 0)
         P = C[:2] + np.where(hit, tpar, 0.0)[..., None] * d[..., :2]
-        del d
         tex = _table_texture(P, bg)
-        del P
         shade = st.ambient + st.diffuse * max(L[2], 0.0)
-        bg_samples = np.where(hit, bg.albedo * (1 + tex) * shade,
-                              bg.wall_albedo * st.ambient).astype(np.float32)
-        del tex, hit
+        bg_pix = np.where(hit, bg.albedo * (1 + tex) * shade,
+                          bg.wall_albedo * st.ambient).astype(np.float32)
+        bg_samples = np.repeat(np.repeat(bg_pix, s, axis=0), s, axis=1)
         box = (float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max()))
         bg_depth = np.full(bg_samples.shape, np.inf, np.float64)
         c = _CameraCache(cam, xs, ys, bg_samples, bg_depth, bg_samples[:0], light_cam, box,

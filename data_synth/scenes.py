@@ -273,14 +273,24 @@ class LoadHistory:
 
 @dataclass(frozen=True)
 class Board:
-    """The ChArUco calibration board a user films first (OpenCV's conventions)."""
+    """The calibration board a user films first (fields of
+    :class:`calibration.boards.BoardSpec`) and how many views of it."""
 
-    squares_x: int = 9
-    squares_y: int = 6
-    square_mm: float = 12.0
-    marker_mm: float = 9.0
+    type: str = "charuco"
+    squares_x: int = 11
+    squares_y: int = 8
+    square_mm: float = 15.0
+    marker_mm: float = 11.0
     dictionary: str = "DICT_5X5_100"
-    n_views: int = 16
+    n_views: int = 20
+
+    def spec(self) -> Any:
+        """The :class:`calibration.boards.BoardSpec` of this board."""
+        from calibration.boards import BoardSpec
+
+        return BoardSpec(type=self.type, squares_x=self.squares_x, squares_y=self.squares_y,
+                         square_mm=self.square_mm, marker_mm=self.marker_mm,
+                         dictionary=self.dictionary)
 
 
 @dataclass(frozen=True)
