@@ -1,0 +1,338 @@
+"""``optimize()``: design -> batch BO -> least-squares polish -> identifiability.
+
+A thin loop over the ask/tell :class:`~inversion.optimizer.BayesOptimizer`; simulations go
+through an executor (local processes by default, Dask for a cluster), every ask and tell
+goes to the journal, and a resumed run re-uses every completed simulation.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from softscope.errors import ComputationError, InputError
+
+from .executors import make_executor
+from .identifiability import SCAN_FRACTIONS, IdentifiabilityReport, analyze
+from .observations import Observations, PredictionError
+from .optimizer import BayesOptimizer
+from .polish import finite_difference_jacobian, polish as run_polish
+from .result import InversionResult
+from .space import Space
+from .trials import Trial
+
+__all__ = ["optimize", "Progress", "Runner"]
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the progress callback receives after every told simulation.
+
+    Attributes
+    ----------
+    evaluation : int
+        Simulations completed so far, this one included (the ``evaluation`` timeline).
+    budget : int
+    phase : str
+        ``design``, ``bo``, ``polish`` or ``scan``.
+    best_loss : float or None
+        Lowest chi-square so far.
+    best_params : dict or None
+        Parameters of that trial.
+    trial : Trial
+        The trial just told.
+    """
+
+    evaluation: int
+    budget: int
+    phase: str
+    best_loss: float | None
+    best_params: dict[str, Any] | None
+    trial: Trial
+
+
+class Runner:
+    """Runs trials through an executor and tells the optimiser (shared by all phases)."""
+
+    def __init__(self, opt: BayesOptimizer, executor: Any, observations: Observations,
+                 budget: int, callback: Callable[[Progress], None] | None = None):
+        self.opt = opt
+        self.executor = executor
+        self.obs = observations
+        self.budget = budget
+        self.callback = callback
+        self._cache: dict[bytes, int] = {}
+        for t in opt.trials:
+            self._cache.setdefault(np.asarray(t.z, dtype=float).tobytes(), t.trial_id)
+
+    @property
+    def n_done(self) -> int:
+        return sum(1 for t in self.opt.trials if t.status != "pending")
+
+    def run(self, trials: Sequence[Trial]) -> None:
+        """Simulate ``trials`` (pending) in parallel and tell each outcome as it arrives."""
+        jobs = [(t.trial_id, t.params) for t in trials]
+        for out in self.executor.run(jobs):
+            t = self.opt.trial(out.key)
+            if out.ok:
+                try:
+                    r = self.obs.residuals(out.value)
+                    new = self.opt.tell(out.key, residuals=r, t_start=out.t_start,
+                                        t_end=out.t_end, worker=out.worker)
+                except PredictionError as e:
+                    new = self.opt.tell(out.key, status="failed", reason=str(e),
+                                        t_start=out.t_start, t_end=out.t_end, worker=out.worker)
+            else:
+                new = self.opt.tell(out.key, status="failed", reason=out.error,
+                                    t_start=out.t_start, t_end=out.t_end, worker=out.worker)
+            if self.callback is not None:
+                best = self.opt.best()
+                self.callback(Progress(self.n_done, self.budget, t.phase,
+                                       None if best is None else best.loss,
+                                       None if best is None else dict(best.params), new))
+
+    def evaluator(self, phase: str) -> tuple[Callable[[Sequence[np.ndarray]], list], Callable[[], int]]:
+        """A cached batch evaluator ``[z, ...] -> [residuals or None, ...]`` for one phase.
+
+        Points already in the journal are never simulated again; the counter counts the
+        distinct points this phase asked for that were not known before it started, plus
+        those it finds from an earlier (interrupted) run of the same phase, so a resumed
+        phase stops where the uninterrupted one would have.
+        """
+        counted: set[bytes] = set()
+        before = {k for k, tid in self._cache.items() if self.opt.trial(tid).phase != phase}
+        batch = [None]
+
+        def evaluate(Z: Sequence[np.ndarray]) -> list:
+            keys, run = [], []
+            b = self.opt.new_batch_index()
+            for z in Z:
+                z = np.asarray(z, dtype=float)
+                k = z.tobytes()
+                keys.append(k)
+                if k not in before:
+                    counted.add(k)
+                tid = self._cache.get(k)
+                if tid is None:
+                    t = self.opt.register(z, phase, batch=b)
+                    self._cache[k] = t.trial_id
+                    run.append(t)
+                elif self.opt.trial(tid).status == "pending" and all(r.trial_id != tid for r in run):
+                    run.append(self.opt.trial(tid))
+            if run:
+                self.run(run)
+            out = []
+            for k in keys:
+                t = self.opt.trial(self._cache[k])
+                out.append(t.residuals if t.status == "ok" else None)
+            return out
+
+        return evaluate, lambda: len(counted)
+
+
+def _diverse_starts(trials: Sequence[Trial], space: Space, k: int,
+                    min_dist: float = 0.1) -> list[np.ndarray]:
+    """Up to ``k`` ok trials in loss order, each at least ``min_dist`` (unit-cube max-norm)
+    from the ones already taken: starting points in different basins."""
+    ok = sorted((t for t in trials if t.status == "ok"), key=lambda t: (t.loss, t.trial_id))
+    chosen: list[np.ndarray] = []
+    for t in ok:
+        z = np.asarray(t.z, dtype=float)
+        u = space.to_unit(z)
+        if all(np.max(np.abs(u - space.to_unit(c))) >= min_dist for c in chosen):
+            chosen.append(z)
+            if len(chosen) >= k:
+                break
+    return chosen
+
+
+def _as_observations(observations: Any) -> Observations:
+    if isinstance(observations, Observations):
+        return observations
+    if isinstance(observations, tuple) and len(observations) == 2:
+        return Observations.single(*observations)
+    raise InputError("observations must be an inversion.Observations or a (y, sigma) pair, got "
+                     f"{type(observations).__name__}")
+
+
+def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
+             observations: Observations | tuple, *, budget: int = 150, batch_size: int = 10,
+             n_initial: int | None = None, acquisition: str = "mgf", executor: Any = None,
+             n_workers: int | None = None, timeout: float | None = None,
+             journal: str | None = None, seed: int = 0, polish: bool = True,
+             polish_budget: int | None = None, polish_starts: int = 3, good_fit: float = 2.0,
+             identify: bool = True, scan: bool = True,
+             rel_step: float = 1e-6, callback: Callable[[Progress], None] | None = None,
+             **optimizer_options: Any) -> InversionResult:
+    """Fit ``space``'s parameters of ``simulate`` to ``observations``.
+
+    Parameters
+    ----------
+    simulate : callable
+        Picklable forward model ``simulate(params: dict[str, float]) -> ndarray`` (flat, in
+        the observations' block order) or ``-> dict[block name, ndarray]``. An exception or
+        NaN output is a failed simulation (recorded, not fatal).
+    space : Space
+        Parameters and bounds (log10 search coordinates for log parameters).
+    observations : Observations or (y, sigma)
+        Measured values and their standard deviations.
+    budget : int
+        Maximum number of simulations in all phases (design, BO, polish, scans).
+    batch_size : int
+        Simulations per BO batch (run in parallel).
+    n_initial : int or None
+        Initial space-filling design size (default: two batches).
+    acquisition : {"mgf", "ei", "lcb"}
+    executor : None, "processes", "serial", distributed.Client, "tcp://..." or executor
+        Where simulations run (default: local worker processes).
+    n_workers, timeout : int, float
+        Worker processes and per-simulation time limit (s) of an executor made here.
+    journal : path or None
+        SQLite journal; an existing one is resumed (no completed simulation is repeated).
+    seed : int
+        Root seed; batch ``b`` draws from ``(seed, b)``.
+    polish : bool
+        Run the trust-region least-squares polish after the BO phase.
+    polish_budget : int or None
+        Simulations reserved for the polish (default ``min(18 (p + 1), 0.45 budget)``).
+    polish_starts : int
+        Most distinct good points the polish starts from: it restarts from the next one
+        when a run ends with reduced chi2 above ``good_fit`` and budget is left.
+    good_fit : float
+        Reduced chi-square accepted as "at the noise floor".
+    identify : bool
+        Evaluate the identifiability report (a Jacobian and flat-direction scans).
+    scan : bool
+        Scan flat directions with simulations (else extents from the quadratic model).
+    rel_step : float
+        Finite-difference step as a fraction of each search range.
+    callback : callable or None
+        Called with a :class:`Progress` after every told simulation.
+    **optimizer_options
+        Passed to :class:`~inversion.optimizer.BayesOptimizer` (``temperature``, ``kappa``,
+        ``design``, ``n_estimators``, ...).
+
+    Returns
+    -------
+    InversionResult
+    """
+    t_start = time.time()
+    if not isinstance(space, Space):
+        raise InputError(f"space must be an inversion.Space, got {type(space).__name__}")
+    obs = _as_observations(observations)
+    if not (isinstance(budget, (int, np.integer)) and budget >= 1):
+        raise InputError(f"budget must be an integer >= 1, got {budget!r}")
+    active = np.flatnonzero(space.is_continuous)
+    p = len(active)
+    if polish_budget is None:
+        polish_budget = min(18 * (p + 1), int(0.45 * budget)) if polish and p else 0
+    if polish_budget < 0 or polish_budget > budget:
+        raise InputError(f"polish_budget must be in [0, budget], got {polish_budget}")
+    n_scan_dirs = min(p, 2)
+    scan_reserve = (2 * len(SCAN_FRACTIONS) * n_scan_dirs) if (identify and scan) else 0
+    jac_reserve = (p if identify else 0)
+    n_bo = max(budget - (polish_budget if polish else 0) - scan_reserve - jac_reserve, 1)
+    n_bo = min(n_bo, budget)
+
+    opt = BayesOptimizer(space, acquisition=acquisition, batch_size=batch_size,
+                         n_initial=n_initial, seed=seed, journal=journal,
+                         meta={"observations": obs.fingerprint()}, **optimizer_options)
+    own = not (hasattr(executor, "run") and hasattr(executor, "close"))
+    exe = make_executor(simulate, executor, n_workers=n_workers, timeout=timeout)
+    runner = Runner(opt, exe, obs, budget, callback)
+    try:
+        # 1. re-queue what was in flight when a previous run died
+        pend = opt.pending()
+        if pend:
+            runner.run(pend)
+        # 2. design + BO batches
+        while True:
+            asked = sum(1 for t in opt.trials if t.phase in ("design", "bo"))
+            q = min(opt.batch_size, n_bo - asked)
+            if q <= 0:
+                break
+            runner.run(opt.ask(q))
+        best = opt.best()
+        if best is None:
+            reasons = sorted({t.reason for t in opt.trials if t.status == "failed"})[:3]
+            raise ComputationError(
+                f"all {len(opt.trials)} simulations failed; first reasons: {'; '.join(reasons)}")
+        z_best = np.asarray(best.z, dtype=float)
+        r_best = best.residuals
+        jac = None
+        message = ""
+        # 3. polish. The BO best may sit in a local minimum's basin: when a run ends with
+        # a fit worse than the noise (reduced chi2 > good_fit) and budget is left, restart
+        # from the next distinct good point; keep the best.
+        if polish and p and polish_budget > 0:
+            evaluate, counter = runner.evaluator("polish")
+            cap = min(polish_budget, budget - runner.n_done)
+            starts = _diverse_starts(opt.trials, space, polish_starts)
+            dof = max(obs.n_observed - p, 1)
+            results = []
+            try:
+                for i, z0 in enumerate(starts):
+                    left = cap - counter()
+                    if left < 2 * (p + 1):
+                        break
+                    last = i == len(starts) - 1
+                    results.append(run_polish(evaluate, z0, active, space.lower, space.upper,
+                                              left if last else max(int(0.6 * left), 2 * (p + 1)),
+                                              rel_step=rel_step, counter=counter))
+                    if min(r.loss for r in results) / dof <= good_fit:
+                        break
+                if results:
+                    pr = min(results, key=lambda r: r.loss)
+                    message = (f"{pr.message} ({counter()} simulations, {len(results)} start(s), "
+                               f"{sum(r.n_jacobians for r in results)} Jacobians)")
+                    if pr.loss <= best.loss:
+                        z_best, r_best, jac = pr.z, pr.residuals, pr.jacobian
+            except RuntimeError as e:
+                message = f"polish failed: {e}"
+        # 4. identifiability
+        report: IdentifiabilityReport | None = None
+        if identify and p:
+            evaluate, counter = runner.evaluator("scan")
+            if jac is None and budget - runner.n_done >= p:
+                try:
+                    jac, _ = finite_difference_jacobian(evaluate, z_best, active, space.lower,
+                                                        space.upper, rel_step, r0=r_best)
+                except RuntimeError as e:
+                    message += f"; Jacobian at the optimum failed: {e}"
+            if jac is not None:
+                def scan_chi2(Z: Sequence[np.ndarray]) -> list:
+                    return [None if r is None else float(r @ r) for r in evaluate(Z)]
+
+                report = analyze(space, z_best, jac, r_best, active,
+                                 scan=scan_chi2 if scan else None, trials=opt.trials,
+                                 scan_budget=max(budget - runner.n_done, 0))
+        trials = tuple(opt.trials)
+        best_tid = next((t.trial_id for t in trials if np.asarray(t.z).tobytes()
+                         == np.asarray(z_best).tobytes() and t.status == "ok"), best.trial_id)
+        best_trial = opt.trial(best_tid)
+        status = {n: "not assessed" for n in space.names}
+        sigma: dict[str, float | None] = {n: None for n in space.names}
+        if report is not None:
+            for n, e in report.estimates.items():
+                status[n] = e.status
+                sigma[n] = e.sigma if e.status == "identified" else None
+        by_phase: dict[str, int] = {}
+        for t in trials:
+            if t.status != "pending":
+                by_phase[t.phase] = by_phase.get(t.phase, 0) + 1
+        return InversionResult(
+            space=space, best_params=dict(best_trial.params), best_loss=float(best_trial.loss),
+            best_trial_id=best_tid, sigma=sigma, status=status, identifiability=report,
+            trials=trials, n_evaluations=sum(by_phase.values()),
+            n_failed=sum(1 for t in trials if t.status == "failed"),
+            wall_time=time.time() - t_start, seed=seed, polish_message=message,
+            evaluations_by_phase=by_phase)
+    finally:
+        if own:
+            exe.close()
+        if opt.journal is not None and journal is not None and not hasattr(journal, "write"):
+            opt.journal.close()

@@ -1,0 +1,535 @@
+"""Identifiability and uncertainty from the weighted Jacobian at the optimum.
+
+With weighted residuals ``r = (y - m) / sigma`` and their Jacobian ``J`` (in search
+coordinates), the Gauss-Newton covariance is ``(J^T J)^-1`` and the chi-square rises by
+``(J dz)^2`` along a step ``dz``. The SVD ``J = U S V^T`` names the directions:
+
+* a *stiff* direction (large singular value) is measured;
+* a *flat* direction (1-sigma step ``1/s`` larger than ``flat_fraction`` of the search box
+  along it) is not measured by the data. It is named (``log10 E_b + log10 E_a``: scaling
+  both moduli together changes nothing), scanned with real simulations out to the search
+  bounds, and reported as
+
+  - ``not identifiable`` when it mixes several parameters; the combinations orthogonal to
+    it (``E_a/E_b``, ``C - W``) are reported as measured instead;
+  - ``lower bound`` / ``upper bound`` for a single parameter whose loss stays flat out to
+    one search bound (a nearly rigid inclusion: ``E_a > 3e5 Pa``);
+  - ``identified`` (weakly, with the scanned interval) when the scan closes on both sides.
+
+Evaluated trials with a chi-square within ``delta_chi2`` of the best are collected as
+*equivalent optima* and their parameter ranges reported, never silently reduced to one.
+Intervals are 1 sigma (``delta_chi2 = 1``), scaled by the reduced chi-square when that
+exceeds 1 (a model that does not fit).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .space import Space
+from .trials import Trial
+
+__all__ = ["ParameterEstimate", "FlatDirection", "Combination", "Equivalence",
+           "IdentifiabilityReport", "analyze", "STATUSES"]
+
+STATUSES = ("identified", "lower bound", "upper bound", "not identifiable", "not assessed",
+            "discrete")
+
+#: scan(list of full z vectors) -> list of chi-square (None = failed)
+Scan = Callable[[Sequence[np.ndarray]], list]
+SCAN_FRACTIONS = (0.02, 0.1, 0.3, 0.6, 1.0)
+
+
+def _fmt(v: float) -> str:
+    if v == 0 or (1e-3 <= abs(v) < 1e5):
+        return f"{v:.6g}"
+    return f"{v:.4e}"
+
+
+@dataclass(frozen=True)
+class ParameterEstimate:
+    """What the data say about one parameter.
+
+    Attributes
+    ----------
+    name, unit : str
+    value : float
+        Best-fit value in physical units (the point the forward model was run at; for a
+        parameter that is not identifiable this is one of many equivalent values).
+    status : str
+        One of :data:`STATUSES`.
+    sigma_z : float or None
+        1-sigma uncertainty in search coordinates (log10 units for a log parameter).
+    sigma : float or None
+        1-sigma in physical units (linear parameters; first-order for log ones).
+    factor : float or None
+        Multiplicative 1-sigma factor ``10**sigma_z`` of a log parameter (``x */ factor``).
+    interval : tuple or None
+        Physical 1-sigma interval, or the one-sided/equivalence range for bounds.
+    bound : float or None
+        The bound value for ``lower bound`` / ``upper bound``.
+    note : str
+        One line of explanation.
+    """
+
+    name: str
+    value: float
+    status: str
+    unit: str = ""
+    log: bool = False
+    sigma_z: float | None = None
+    sigma: float | None = None
+    factor: float | None = None
+    interval: tuple[float, float] | None = None
+    bound: float | None = None
+    note: str = ""
+
+    @property
+    def identified(self) -> bool:
+        return self.status == "identified"
+
+    def text(self) -> str:
+        u = f" {self.unit}" if self.unit else ""
+        if self.status == "identified" and self.sigma_z is not None:
+            if self.log:
+                rel = 100 * math.log(10) * self.sigma_z
+                s = f"{self.name} = {_fmt(self.value)}{u} x/ {self.factor:.6g} (1 sigma, {rel:.3g} %)"
+            else:
+                s = f"{self.name} = {_fmt(self.value)} +- {_fmt(self.sigma)}{u} (1 sigma)"
+            s += "  identified"
+        elif self.status == "lower bound":
+            s = f"{self.name} > {_fmt(self.bound)}{u}  lower bound"
+        elif self.status == "upper bound":
+            s = f"{self.name} < {_fmt(self.bound)}{u}  upper bound"
+        elif self.status == "not identifiable":
+            s = f"{self.name}: not identifiable (best-fit value {_fmt(self.value)}{u} is one of many)"
+        else:
+            s = f"{self.name} = {_fmt(self.value)}{u}  {self.status}"
+        return s + (f"; {self.note}" if self.note else "")
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("name", "value", "status", "unit", "log", "sigma_z",
+                                              "sigma", "factor", "interval", "bound", "note")}
+
+
+@dataclass(frozen=True)
+class FlatDirection:
+    """A direction in search coordinates the data do not constrain."""
+
+    coefficients: dict[str, float]   # coordinate label -> component (unit vector)
+    label: str                       # e.g. "log10 E_b + log10 E_a"
+    singular_value: float
+    extent: tuple[float, float]      # scanned range of the step t along it (t_lo <= 0 <= t_hi)
+    open_ends: tuple[bool, bool]     # (t_lo reaches the search bound, t_hi reaches it)
+    scan: tuple[tuple[float, float | None], ...] = ()  # (t, delta chi2) evaluated
+
+    def to_dict(self) -> dict:
+        return {"coefficients": self.coefficients, "label": self.label,
+                "singular_value": self.singular_value, "extent": list(self.extent),
+                "open_ends": list(self.open_ends), "scan": [list(s) for s in self.scan]}
+
+
+@dataclass(frozen=True)
+class Combination:
+    """A measured combination of parameters that are not identifiable one by one."""
+
+    label: str          # "E_a/E_b", "C - W"
+    value: float        # physical value of the combination
+    sigma_z: float      # 1 sigma of the combination in search coordinates
+    log: bool           # ratio/product (multiplicative sigma) or sum/difference
+    unit: str = ""
+
+    def text(self) -> str:
+        if self.log:
+            f = 10**self.sigma_z
+            rel = 100 * math.log(10) * self.sigma_z
+            return f"{self.label} = {_fmt(self.value)} x/ {f:.6g} (1 sigma, {rel:.3g} %)"
+        u = f" {self.unit}" if self.unit else ""
+        return f"{self.label} = {_fmt(self.value)} +- {_fmt(self.sigma_z)}{u} (1 sigma)"
+
+    def to_dict(self) -> dict:
+        return {"label": self.label, "value": self.value, "sigma_z": self.sigma_z,
+                "log": self.log, "unit": self.unit, "text": self.text()}
+
+
+@dataclass(frozen=True)
+class Equivalence:
+    """Evaluated points whose loss equals the best within ``delta_chi2``."""
+
+    n_points: int
+    delta_chi2: float
+    ranges: dict[str, tuple[float, float]]   # physical min, max over the equivalent set
+    trial_ids: tuple[int, ...]
+
+    def text(self, space: Space) -> str:
+        parts = []
+        for n, (a, b) in self.ranges.items():
+            u = space[n].unit
+            parts.append(f"{n} from {_fmt(a)} to {_fmt(b)}{(' ' + u) if u else ''}")
+        return (f"{self.n_points} evaluated points fit as well as the best (chi2 within "
+                f"{self.delta_chi2:.3g}): " + ", ".join(parts) + " - equivalent optima, not one answer")
+
+    def to_dict(self) -> dict:
+        return {"n_points": self.n_points, "delta_chi2": self.delta_chi2,
+                "ranges": {k: list(v) for k, v in self.ranges.items()},
+                "trial_ids": list(self.trial_ids)}
+
+
+@dataclass(frozen=True)
+class IdentifiabilityReport:
+    """Uncertainty and identifiability at the optimum (see the module docstring)."""
+
+    estimates: dict[str, ParameterEstimate]
+    flat_directions: tuple[FlatDirection, ...]
+    combinations: tuple[Combination, ...]
+    equivalences: tuple[Equivalence, ...]
+    chi2: float
+    dof: int
+    singular_values: tuple[float, ...]
+    coordinates: tuple[str, ...]
+    covariance_z: np.ndarray = field(repr=False)  # (p, p) in active search coords, stiff part
+    delta_chi2: float = 1.0
+    notes: tuple[str, ...] = ()
+    space: Space | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def reduced_chi2(self) -> float:
+        return self.chi2 / self.dof if self.dof > 0 else float("nan")
+
+    def summary(self) -> str:
+        lines = [f"chi2 = {self.chi2:.4g} for {self.dof} degrees of freedom "
+                 f"(reduced {self.reduced_chi2:.3g})"]
+        for e in self.estimates.values():
+            lines.append("  " + e.text())
+        if self.combinations:
+            lines.append("identifiable combinations:")
+            lines += ["  " + c.text() for c in self.combinations]
+        for f in self.flat_directions:
+            lo, hi = f.open_ends
+            ends = {(True, True): "flat out to the search bounds on both sides",
+                    (True, False): "flat out to a search bound on one side",
+                    (False, True): "flat out to a search bound on one side",
+                    (False, False): "closes within the search box"}[(lo, hi)]
+            lines.append(f"flat direction: {f.label} (singular value {f.singular_value:.3g}; "
+                         f"{ends})")
+        if self.space is not None:
+            lines += ["equivalence: " + q.text(self.space) for q in self.equivalences]
+        lines += list(self.notes)
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        return {
+            "estimates": {k: v.to_dict() for k, v in self.estimates.items()},
+            "flat_directions": [f.to_dict() for f in self.flat_directions],
+            "combinations": [c.to_dict() for c in self.combinations],
+            "equivalences": [q.to_dict() for q in self.equivalences],
+            "chi2": self.chi2, "dof": self.dof, "reduced_chi2": self.reduced_chi2,
+            "singular_values": list(self.singular_values), "coordinates": list(self.coordinates),
+            "covariance_z": np.asarray(self.covariance_z).tolist(),
+            "delta_chi2": self.delta_chi2, "notes": list(self.notes),
+            "summary": self.summary(),
+        }
+
+
+def _direction_label(v: np.ndarray, labels: Sequence[str], keep: np.ndarray) -> str:
+    big = np.abs(v[keep]).max()
+    terms = []
+    for j in np.flatnonzero(keep):
+        c = v[j] / big
+        mag = abs(c)
+        coef = "" if abs(mag - 1) < 0.05 else f"{mag:.2g} "
+        sign = "-" if c < 0 else "+"
+        terms.append((sign, f"{coef}{labels[j]}"))
+    out = ("-" if terms[0][0] == "-" else "") + terms[0][1]
+    for s, t in terms[1:]:
+        out += f" {s} {t}"
+    return out
+
+
+def _box_exits(z: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
+    """Largest steps t_minus <= 0 <= t_plus keeping z + t v inside [lo, hi]."""
+    tp, tm = np.inf, -np.inf
+    for zj, vj, a, b in zip(z, v, lo, hi):
+        if abs(vj) < 1e-12:
+            continue
+        t1, t2 = (a - zj) / vj, (b - zj) / vj
+        tm = max(tm, min(t1, t2))
+        tp = min(tp, max(t1, t2))
+    return min(tm, 0.0), max(tp, 0.0)
+
+
+def _side_extent(ts: list[float], d: list[float | None], delta: float) -> tuple[float, bool]:
+    """Walk outwards: where delta chi2 first exceeds ``delta`` (interpolated), or the end."""
+    t_prev, d_prev = 0.0, 0.0
+    for t, di in zip(ts, d):
+        if di is None:  # a failed simulation: the data end here, honestly not "flat"
+            return t_prev, False
+        if di > delta:
+            frac = (delta - d_prev) / (di - d_prev) if di > d_prev else 1.0
+            return t_prev + frac * (t - t_prev), False
+        t_prev, d_prev = t, max(di, 0.0)
+    return (ts[-1] if ts else 0.0), True
+
+
+def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.ndarray,
+            active: Sequence[int], *, scan: Scan | None = None, trials: Sequence[Trial] = (),
+            flat_fraction: float = 0.05, delta_chi2: float = 1.0,
+            scan_fractions: Sequence[float] = SCAN_FRACTIONS,
+            scan_budget: int | None = None) -> IdentifiabilityReport:
+    """Identifiability report at the optimum ``z``.
+
+    Parameters
+    ----------
+    space : Space
+    z : ndarray ``(dim,)``
+        Optimum in search coordinates.
+    jacobian : ndarray ``(n_observed, p)``
+        Weighted-residual Jacobian w.r.t. the ``active`` coordinates at ``z``.
+    residuals : ndarray ``(n_observed,)``
+        Weighted residuals at ``z``.
+    active : sequence of int ``(p,)``
+        The continuous coordinates the Jacobian covers.
+    scan : callable or None
+        Batch chi-square evaluator for the flat-direction scans (runs simulations); without
+        it the extents come from the quadratic model.
+    trials : sequence of Trial
+        Evaluated trials, searched for equivalent optima.
+    flat_fraction : float
+        A direction is flat when its 1-sigma step exceeds this fraction of the search box
+        along it.
+    delta_chi2 : float
+        Chi-square rise that defines the intervals (1 = 1 sigma).
+    scan_budget : int or None
+        Most simulations the scans may run; if they need more, the extents come from the
+        quadratic model and a note says so.
+    """
+    z = np.asarray(z, dtype=float)
+    active = np.asarray(active, dtype=int)
+    J = np.asarray(jacobian, dtype=float)
+    r = np.asarray(residuals, dtype=float)
+    chi2 = float(r @ r)
+    p = len(active)
+    dof = int(r.size - p)
+    red = chi2 / dof if dof > 0 else 0.0
+    delta = delta_chi2 * max(1.0, red)
+    notes: list[str] = []
+    if red > 2.0:
+        notes.append(f"note: reduced chi2 {red:.3g} > 2: the model does not fit the data "
+                     f"within sigma; intervals are scaled by it")
+    labels_all = [space.coordinate_label(i) for i in range(space.dim)]
+    labels = [labels_all[i] for i in active]
+    lo, hi = space.lower[active], space.upper[active]
+    za = z[active]
+    if p:
+        _, s, Vt = np.linalg.svd(J, full_matrices=False)
+    else:
+        s, Vt = np.zeros(0), np.zeros((0, 0))
+    s = np.concatenate([s, np.zeros(p - len(s))]) if len(s) < p else s
+    if len(Vt) < p:  # fewer residuals than parameters: complete the basis
+        Q, _ = np.linalg.qr(np.concatenate([Vt.T, np.eye(p)], axis=1))
+        Vt = Q[:, :p].T
+    smax = float(s.max()) if p and s.max() > 0 else 1.0
+    flat_idx, stiff_idx = [], []
+    for k in range(p):
+        ext = 0.5 * float(np.abs(Vt[k]) @ (hi - lo))
+        if s[k] <= 1e-9 * smax or 1.0 / s[k] > flat_fraction * ext:
+            flat_idx.append(k)
+        else:
+            stiff_idx.append(k)
+    Vs = Vt[stiff_idx].T
+    cov = (Vs / s[stiff_idx] ** 2) @ Vs.T * max(1.0, red) if stiff_idx else np.zeros((p, p))
+
+    # ---- flat directions: name, scan, extents
+    flats: list[FlatDirection] = []
+    flat_vecs: list[np.ndarray] = []
+    flat_members: list[np.ndarray] = []
+    if flat_idx and scan is not None:
+        requests, meta = [], []
+        for k in flat_idx:
+            v = Vt[k] * np.sign(Vt[k][np.argmax(np.abs(Vt[k]))])
+            tm, tp = _box_exits(za, v, lo, hi)
+            for side, tmax in ((0, tm), (1, tp)):
+                for f in scan_fractions:
+                    if abs(tmax) > 1e-12:
+                        zz = z.copy()
+                        zz[active] = np.clip(za + f * tmax * v, lo, hi)
+                        requests.append(zz)
+                        meta.append((k, side, f * tmax))
+        if scan_budget is not None and len(requests) > scan_budget:
+            notes.append(f"note: flat directions not scanned ({len(requests)} simulations "
+                         f"needed, {scan_budget} left in the budget): extents from the "
+                         f"quadratic model")
+            requests, meta = [], []
+        chi = scan(requests) if requests else []
+        scanned: dict[tuple[int, int], list[tuple[float, float | None]]] = {}
+        for (k, side, t), c in zip(meta, chi):
+            scanned.setdefault((k, side), []).append((t, None if c is None else c - chi2))
+    else:
+        scanned = {}
+    for k in flat_idx:
+        v = Vt[k] * np.sign(Vt[k][np.argmax(np.abs(Vt[k]))])
+        tm, tp = _box_exits(za, v, lo, hi)
+        ends, ext = [], []
+        pts: list[tuple[float, float | None]] = []
+        for side, tmax in ((0, tm), (1, tp)):
+            sc = scanned.get((k, side))
+            if sc:
+                t_e, open_ = _side_extent([abs(t) for t, _ in sc], [d for _, d in sc], delta)
+                pts += sc
+            elif abs(tmax) <= 1e-12:
+                t_e, open_ = 0.0, True   # sitting on the search bound
+            else:  # quadratic model only
+                reach = math.sqrt(delta) / s[k] if s[k] > 0 else math.inf
+                t_e, open_ = (min(reach, abs(tmax)), reach >= abs(tmax))
+            ext.append(-t_e if side == 0 else t_e)
+            ends.append(open_)
+        keep = np.abs(v) >= 0.2 * np.abs(v).max()
+        flats.append(FlatDirection(
+            coefficients={labels[j]: float(v[j]) for j in range(p) if abs(v[j]) > 1e-3},
+            label=_direction_label(v, labels, keep), singular_value=float(s[k]),
+            extent=(float(ext[0]), float(ext[1])), open_ends=(bool(ends[0]), bool(ends[1])),
+            scan=tuple(sorted(pts, key=lambda q: q[0]))))
+        flat_vecs.append(v)
+        flat_members.append(keep)
+
+    # ---- per-parameter estimates
+    estimates: dict[str, ParameterEstimate] = {}
+    pos = {int(i): k for k, i in enumerate(active)}
+    involved_any = np.zeros(p, dtype=bool)
+    for keep in flat_members:
+        involved_any |= keep
+    for i, par in enumerate(space.parameters):
+        value = space.from_search(z)[par.name]
+        unit, log = par.unit, bool(space.is_log[i])
+        if i not in pos:
+            estimates[par.name] = ParameterEstimate(
+                par.name, value, "discrete", unit, log,
+                note="integer/categorical: best value of the search, no interval")
+            continue
+        j = pos[i]
+        to_phys = (lambda zz, _p=par: float(_p.from_search(zz)))
+        if not involved_any[j]:
+            sz = float(math.sqrt(max(cov[j, j], 0.0)))
+            if log:
+                f = 10**sz
+                est = ParameterEstimate(par.name, value, "identified", unit, log, sigma_z=sz,
+                                        sigma=value * math.log(10) * sz, factor=f,
+                                        interval=(value / f, value * f))
+            else:
+                est = ParameterEstimate(par.name, value, "identified", unit, log, sigma_z=sz,
+                                        sigma=sz, interval=(value - sz, value + sz))
+            at = min(za[j] - lo[j], hi[j] - za[j]) <= 1e-3 * (hi[j] - lo[j])
+            if at:
+                est = ParameterEstimate(**{**est.to_dict(), "note": "at the search bound: the "
+                                           "best fit may lie outside the range searched"})
+            estimates[par.name] = est
+            continue
+        # member of one or more flat directions: use the first it dominates
+        ks = [m for m, keep in enumerate(flat_members) if keep[j]]
+        m = ks[0]
+        fd, v = flats[m], flat_vecs[m]
+        a = za[j] + fd.extent[0] * v[j]
+        b = za[j] + fd.extent[1] * v[j]
+        open_a, open_b = fd.open_ends  # ends in t; map to the parameter's low/high side
+        if v[j] < 0:
+            a, b, open_a, open_b = b, a, open_b, open_a
+        phys = (to_phys(min(a, b)), to_phys(max(a, b)))
+        single = int(flat_members[m].sum()) == 1 and len(ks) == 1
+        u = f" {unit}" if unit else ""
+        if single and open_b and not open_a:
+            est = ParameterEstimate(par.name, value, "lower bound", unit, log, bound=phys[0],
+                                    interval=phys, note=f"the loss is flat above "
+                                    f"{_fmt(phys[0])}{u} up to the search bound {_fmt(phys[1])}{u}")
+        elif single and open_a and not open_b:
+            est = ParameterEstimate(par.name, value, "upper bound", unit, log, bound=phys[1],
+                                    interval=phys, note=f"the loss is flat below "
+                                    f"{_fmt(phys[1])}{u} down to the search bound {_fmt(phys[0])}{u}")
+        elif single and not open_a and not open_b:
+            half = 0.5 * abs(b - a)
+            est = ParameterEstimate(par.name, value, "identified", unit, log, sigma_z=half,
+                                    sigma=(value * math.log(10) * half) if log else half,
+                                    factor=10**half if log else None, interval=phys,
+                                    note=f"weakly: scanned interval {_fmt(phys[0])}..{_fmt(phys[1])}{u}")
+        else:
+            lo_txt = "the search bound " if open_a else ""
+            hi_txt = "the search bound " if open_b else ""
+            est = ParameterEstimate(
+                par.name, value, "not identifiable", unit, log, interval=phys,
+                note=f"equivalent fits from {lo_txt}{_fmt(phys[0])} to {hi_txt}{_fmt(phys[1])}{u} "
+                     f"along the flat direction {fd.label}")
+        estimates[par.name] = est
+
+    # ---- identifiable combinations of the parameters in multi-parameter flat directions
+    combos: list[Combination] = []
+    seen_pairs = set()
+    for keep in flat_members:
+        members = np.flatnonzero(keep)
+        if len(members) < 2:
+            continue
+        for x in range(len(members)):
+            for y in range(x + 1, len(members)):
+                a, b = members[x], members[y]
+                for sign in (-1.0, 1.0):
+                    c = np.zeros(p)
+                    c[a], c[b] = 1.0, sign
+                    if any(abs(c @ fv) > 0.1 * np.linalg.norm(c) for fv in flat_vecs):
+                        continue
+                    if (a, b, sign) in seen_pairs:
+                        continue
+                    seen_pairs.add((a, b, sign))
+                    pa, pb = space.parameters[active[a]], space.parameters[active[b]]
+                    la, lb = bool(space.is_log[active[a]]), bool(space.is_log[active[b]])
+                    sz = float(math.sqrt(max(c @ cov @ c, 0.0)))
+                    va, vb = float(pa.from_search(za[a])), float(pb.from_search(za[b]))
+                    if la and lb:
+                        if sign < 0:
+                            num, den = (pa, pb) if va >= vb else (pb, pa)
+                            val = max(va, vb) / min(va, vb)
+                            combos.append(Combination(f"{num.name}/{den.name}", val, sz, True))
+                        else:
+                            combos.append(Combination(f"{pa.name}*{pb.name}", va * vb, sz, True))
+                    elif not la and not lb and pa.unit == pb.unit:
+                        if sign < 0:
+                            first, second = (pa, pb) if va >= vb else (pb, pa)
+                            combos.append(Combination(f"{first.name} - {second.name}",
+                                                      abs(va - vb), sz, False, pa.unit))
+                        else:
+                            combos.append(Combination(f"{pa.name} + {pb.name}", va + vb, sz,
+                                                      False, pa.unit))
+                    else:
+                        lab = f"{labels[a]} {'-' if sign < 0 else '+'} {labels[b]}"
+                        combos.append(Combination(lab, float(za[a] + sign * za[b]), sz, False))
+    for name, est in list(estimates.items()):
+        if est.status == "not identifiable":
+            rel = [c.text() for c in combos if name in c.label.replace("*", " ").replace("/", " ")
+                   .replace("-", " ").replace("+", " ").split()]
+            if rel:
+                estimates[name] = ParameterEstimate(**{**est.to_dict(), "note": est.note +
+                                                       "; measured instead: " + "; ".join(rel)})
+
+    # ---- equivalent optima among the evaluated trials
+    eqs: list[Equivalence] = []
+    ok = [t for t in trials if t.status == "ok" and t.loss is not None]
+    close = [t for t in ok if t.loss <= chi2 + delta]
+    if len(close) >= 2:
+        Zc = np.array([t.z for t in close])
+        ranges = {}
+        for j, i in enumerate(active):
+            spread = float(Zc[:, i].max() - Zc[:, i].min())
+            est = estimates[space.names[i]]
+            tol = max(10 * (est.sigma_z or 0.0), 0.02 * (hi[j] - lo[j]))
+            if spread > tol:
+                par = space.parameters[i]
+                ranges[par.name] = (float(par.from_search(Zc[:, i].min())),
+                                    float(par.from_search(Zc[:, i].max())))
+        if ranges:
+            eqs.append(Equivalence(len(close), delta, ranges, tuple(t.trial_id for t in close)))
+    return IdentifiabilityReport(
+        estimates=estimates, flat_directions=tuple(flats), combinations=tuple(combos),
+        equivalences=tuple(eqs), chi2=chi2, dof=dof, singular_values=tuple(float(x) for x in s),
+        coordinates=tuple(labels), covariance_z=cov, delta_chi2=delta, notes=tuple(notes),
+        space=space)

@@ -1,0 +1,210 @@
+"""Local polish: trust-region least squares on the weighted residuals, parallel Jacobian.
+
+The BO phase finds the basin; :func:`polish` then runs ``scipy.optimize.least_squares``
+(``method="trf"``, search-space bounds) from the best point on the continuous search
+coordinates. Its finite-difference Jacobian is one batch of simulations (the ``p`` steps
+plus the centre, which is normally already known) run in parallel by the executor, so a
+Jacobian costs one simulation's wall time on ``p`` workers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+__all__ = ["polish", "PolishResult", "finite_difference_jacobian", "OutOfBudget"]
+
+#: evaluate(list of full z vectors) -> list of weighted residual vectors (None = failed)
+Evaluate = Callable[[Sequence[np.ndarray]], list]
+
+
+class OutOfBudget(Exception):
+    """The simulation budget of the polish is spent."""
+
+
+@dataclass(frozen=True)
+class PolishResult:
+    """Outcome of :func:`polish`.
+
+    Attributes
+    ----------
+    z : ndarray ``(dim,)``
+        Best search point found (full vector, discrete coordinates unchanged).
+    residuals : ndarray ``(n_observed,)``
+        Weighted residuals at ``z``.
+    loss : float
+        Chi-square at ``z``.
+    jacobian : ndarray ``(n_observed, n_active)`` or None
+        Weighted-residual Jacobian ``d r / d z_active`` at ``z`` if it was evaluated there.
+    n_simulations : int
+        New simulations the polish ran.
+    message : str
+        Why it stopped (scipy's message, or the budget).
+    """
+
+    z: np.ndarray
+    residuals: np.ndarray
+    loss: float
+    jacobian: np.ndarray | None
+    n_simulations: int
+    n_jacobians: int
+    message: str
+
+
+def _steps(z: np.ndarray, active: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+           rel_step: float) -> np.ndarray:
+    h = rel_step * (upper[active] - lower[active])
+    za = z[active]
+    # step inward at an upper bound
+    return np.where(za + h > upper[active], -h, h)
+
+
+def finite_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.ndarray,
+                               lower: np.ndarray, upper: np.ndarray, rel_step: float = 1e-6,
+                               r0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Forward-difference Jacobian of the weighted residuals, as ONE batch of simulations.
+
+    Parameters
+    ----------
+    evaluate : callable
+        Batch evaluator (see :data:`Evaluate`); the batch is the centre plus one step per
+        active coordinate (``p + 1`` points; a cached centre costs nothing).
+    z : ndarray ``(dim,)``
+        Centre in search coordinates.
+    active : ndarray of int ``(p,)``
+        Coordinates to differentiate.
+    rel_step : float
+        Step as a fraction of each coordinate's search range.
+
+    Returns
+    -------
+    J : ndarray ``(n_observed, p)``, r0 : ndarray ``(n_observed,)``
+
+    Raises
+    ------
+    RuntimeError
+        The centre failed, or a column failed in both directions.
+    """
+    h = _steps(z, active, lower, upper, rel_step)
+    pts = []
+    for k, j in enumerate(active):
+        zk = z.copy()
+        zk[j] += h[k]
+        pts.append(zk)
+    res = evaluate([z] + pts)
+    r0 = res[0] if r0 is None else r0
+    if r0 is None:
+        raise RuntimeError("the simulation at the Jacobian centre failed")
+    J = np.empty((r0.size, len(active)))
+    retry = []
+    for k, rk in enumerate(res[1:]):
+        if rk is None:
+            retry.append(k)
+        else:
+            J[:, k] = (rk - r0) / h[k]
+    if retry:  # a failed column: try the step the other way
+        pts = []
+        for k in retry:
+            zk = z.copy()
+            zk[active[k]] -= h[k]
+            pts.append(zk)
+        for k, rk in zip(retry, evaluate(pts)):
+            if rk is None:
+                raise RuntimeError(f"finite-difference column {active[k]} failed both ways")
+            J[:, k] = (r0 - rk) / h[k]
+    return J, r0
+
+
+def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.ndarray,
+           upper: np.ndarray, budget: int, *, rel_step: float = 1e-6, ftol: float = 1e-10,
+           xtol: float = 1e-10, gtol: float = 1e-10, x_scale: Any = "jac",
+           counter: Callable[[], int] = lambda: 0) -> PolishResult:
+    """Trust-region reflective least squares from ``z0`` within ``budget`` new simulations.
+
+    Parameters
+    ----------
+    evaluate : callable
+        Batch evaluator returning weighted residual vectors (None for a failed run); it must
+        cache by point, so the centre of each Jacobian is not simulated twice.
+    z0 : ndarray ``(dim,)``
+        Start (the BO best), search coordinates.
+    active : sequence of int
+        Continuous coordinates to optimise (integer/categorical ones stay at ``z0``).
+    lower, upper : ndarray ``(dim,)``
+        Search bounds.
+    budget : int
+        Maximum number of new simulations.
+    counter : callable
+        Returns the number of new simulations run so far (for the budget).
+    """
+    active = np.asarray(active, dtype=int)
+    z0 = np.asarray(z0, dtype=float)
+    start = counter()
+    p = len(active)
+    seen: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+    worst = [1.0]
+    n_jac = [0]
+    last_jac: dict[bytes, np.ndarray] = {}
+
+    def full(x: np.ndarray) -> np.ndarray:
+        z = z0.copy()
+        z[active] = x
+        return z
+
+    def spent() -> int:
+        return counter() - start
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        z = full(x)
+        if spent() + 1 > budget:
+            raise OutOfBudget
+        r = evaluate([z])[0]
+        if r is None:
+            # a failed run is a very bad point: the trust region shrinks away from it
+            m = next(iter(seen.values()))[1].size if seen else 1
+            return np.full(m, np.sqrt(10.0 * worst[0] / m))
+        seen[z.tobytes()] = (z, r)
+        worst[0] = max(worst[0], float(r @ r))
+        return r
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        z = full(x)
+        if spent() + p > budget:
+            raise OutOfBudget
+        J, _ = finite_difference_jacobian(evaluate, z, active, lower, upper, rel_step)
+        n_jac[0] += 1
+        last_jac.clear()
+        last_jac[z.tobytes()] = J
+        return J
+
+    # the start is normally a told BO trial: a cache hit that fixes the residual size
+    r_start = evaluate([z0])[0]
+    if r_start is None:
+        raise RuntimeError("the polish start point failed to simulate")
+    seen[z0.tobytes()] = (z0, r_start)
+    worst[0] = max(worst[0], float(r_start @ r_start))
+    message = ""
+    lo, hi = lower[active], upper[active]
+    x0 = np.clip(z0[active], lo, hi)
+    if isinstance(x_scale, str) and x_scale == "range":
+        # trust region measured in fractions of each search range (log10 decades and mm
+        # are not comparable units)
+        x_scale = hi - lo
+    try:
+        if p == 0:
+            raise OutOfBudget
+        sol = least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale=x_scale,
+                            ftol=ftol, xtol=xtol, gtol=gtol, max_nfev=10 * budget)
+        message = sol.message
+    except OutOfBudget:
+        message = "stopped: polish budget spent" if p else "no continuous parameter to polish"
+    except RuntimeError as e:
+        message = f"stopped: {e}"
+    key = min(seen, key=lambda k: float(seen[k][1] @ seen[k][1]))
+    z, r = seen[key]
+    return PolishResult(z=z, residuals=r, loss=float(r @ r), jacobian=last_jac.get(key),
+                        n_simulations=spent(), n_jacobians=n_jac[0], message=message)
