@@ -18,9 +18,11 @@ Image coordinates: ``uv[..., 0]`` = column, ``uv[..., 1]`` = row, pixel centres 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.special import erfc
 
 _SQRT_PI = float(np.sqrt(np.pi))
@@ -111,7 +113,7 @@ def find_seeds(response: np.ndarray, radius_px: float, threshold: float,
     """Local extrema of ``sign * response`` above ``threshold``: integer (N, 2) uv and values."""
     import cv2
 
-    r = sign * response
+    r = np.ascontiguousarray(sign * response, dtype=np.float32)
     k = max(3, 2 * int(round(0.75 * radius_px)) + 1)
     dil = cv2.dilate(r, np.ones((k, k), np.uint8))
     mask = (r >= dil) & (r > threshold)
@@ -168,6 +170,157 @@ def _crop(image: np.ndarray, roi: tuple[int, int, int, int] | None
     x0, y0 = max(0, int(x0)), max(0, int(y0))
     x1, y1 = min(w, int(x1)), min(h, int(y1))
     return image[y0:y1, x0:x1], x0, y0
+
+
+@njit(cache=True)
+def _disc_model(th, X, Y, F, J):  # pragma: no cover - numba
+    """Blurred elliptical disc on a tilted-plane background; fills F (m,) and J (m, 10)."""
+    m = X.shape[0]
+    cx, cy, A11, A12, A22, aa, bb, lk, gxp, gyp = th[0], th[1], th[2], th[3], th[4], \
+        th[5], th[6], th[7], th[8], th[9]
+    kap = math.exp(lk)
+    half = 0.0
+    for i in range(m):
+        if abs(X[i]) > half:
+            half = abs(X[i])
+    for i in range(m):
+        dx = X[i] - cx
+        dy = Y[i] - cy
+        gx = A11 * dx + A12 * dy
+        gy = A12 * dx + A22 * dy
+        q = dx * gx + dy * gy
+        nrm = 2.0 * math.sqrt(gx * gx + gy * gy) + 1e-3
+        dist = (q - 1.0) / nrm
+        z = kap * dist
+        live = abs(z) < 6.0
+        if z > 6.0:
+            z = 6.0
+        elif z < -6.0:
+            z = -6.0
+        S = 0.5 * math.erfc(z)
+        gz = math.exp(-z * z) / 1.7724538509055159 if live else 0.0
+        dS = -kap * gz
+        inv_n = 1.0 / nrm
+        xs = X[i] / half
+        ys = Y[i] / half
+        F[i] = bb + aa * S + gxp * xs + gyp * ys
+        # parameters cx cy A11 A12 A22: dq and (dgx, dgy)
+        dq0, dgx0, dgy0 = -2.0 * gx, -A11, -A12
+        dq1, dgx1, dgy1 = -2.0 * gy, -A12, -A22
+        dq2, dgx2, dgy2 = dx * dx, dx, 0.0
+        dq3, dgx3, dgy3 = 2.0 * dx * dy, dy, dx
+        dq4, dgx4, dgy4 = dy * dy, 0.0, dy
+        J[i, 0] = aa * dS * (dq0 - dist * 4.0 * (gx * dgx0 + gy * dgy0) * inv_n) * inv_n
+        J[i, 1] = aa * dS * (dq1 - dist * 4.0 * (gx * dgx1 + gy * dgy1) * inv_n) * inv_n
+        J[i, 2] = aa * dS * (dq2 - dist * 4.0 * (gx * dgx2 + gy * dgy2) * inv_n) * inv_n
+        J[i, 3] = aa * dS * (dq3 - dist * 4.0 * (gx * dgx3 + gy * dgy3) * inv_n) * inv_n
+        J[i, 4] = aa * dS * (dq4 - dist * 4.0 * (gx * dgx4 + gy * dgy4) * inv_n) * inv_n
+        J[i, 5] = S
+        J[i, 6] = 1.0
+        J[i, 7] = aa * (-gz * z)
+        J[i, 8] = xs
+        J[i, 9] = ys
+
+
+@njit(cache=True)
+def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
+    """Per-pin robust Levenberg-Marquardt of the disc model (the same algorithm as the
+    numpy path of :func:`fit_pins`, one pin at a time, compiled)."""
+    n, m = Z.shape
+    npar = 10
+    cov = np.full((n, 2, 2), np.nan)
+    cost_out = np.zeros(n)
+    wsum = np.zeros(n)
+    F = np.empty(m)
+    J = np.empty((m, npar))
+    F2 = np.empty(m)
+    J2 = np.empty((m, npar))
+    W = np.ones(m)
+    for p in range(n):
+        th = theta[p].copy()
+        z = Z[p]
+        lam = 1e-2
+        for i in range(m):
+            W[i] = 1.0
+        _disc_model(th, X, Y, F, J)
+        res = z - F
+        for it in range(iterations):
+            if it == 3 or it == 6:
+                sig = 1.4826 * np.median(np.abs(res)) + 1e-3
+                for i in range(m):
+                    r = res[i] / (4.0 * sig)
+                    W[i] = 1.0 / (1.0 + r * r)
+            cost = 0.0
+            for i in range(m):
+                cost += W[i] * res[i] * res[i]
+            H = np.zeros((npar, npar))
+            g = np.zeros(npar)
+            for i in range(m):
+                for a in range(npar):
+                    wj = W[i] * J[i, a]
+                    g[a] += wj * res[i]
+                    for b in range(a, npar):
+                        H[a, b] += wj * J[i, b]
+            for a in range(npar):
+                for b in range(a):
+                    H[a, b] = H[b, a]
+            Aug = H.copy()
+            for a in range(npar):
+                Aug[a, a] += lam * H[a, a] + 1e-12
+            ok = True
+            try:
+                step = np.linalg.solve(Aug, g)
+            except Exception:  # singular
+                ok = False
+                step = np.zeros(npar)
+            trial = th + step
+            if (trial[2] <= 0 or trial[4] <= 0 or trial[2] * trial[4] - trial[3] ** 2 <= 0
+                    or abs(trial[0]) > half or abs(trial[1]) > half):
+                ok = False
+            if ok:
+                _disc_model(trial, X, Y, F2, J2)
+                cost2 = 0.0
+                for i in range(m):
+                    r2 = z[i] - F2[i]
+                    cost2 += W[i] * r2 * r2
+                if cost2 < cost:
+                    th = trial
+                    F[:] = F2
+                    J[:, :] = J2
+                    res = z - F
+                    lam *= 0.3
+                    if lam < 1e-7:
+                        lam = 1e-7
+                    if it >= 6 and abs(step[0]) < 1e-3 and abs(step[1]) < 1e-3:
+                        break
+                else:
+                    lam *= 10.0
+            else:
+                lam *= 10.0
+            if lam > 1e7:
+                lam = 1e7
+        H = np.zeros((npar, npar))
+        cost = 0.0
+        ws = 0.0
+        for i in range(m):
+            cost += W[i] * res[i] * res[i]
+            ws += W[i]
+            for a in range(npar):
+                wj = W[i] * J[i, a]
+                for b in range(npar):
+                    H[a, b] += wj * J[i, b]
+        s2 = cost / max(ws - npar, 1.0)
+        try:
+            Hi = np.linalg.inv(H)
+            for a in range(2):
+                for b in range(2):
+                    cov[p, a, b] = Hi[a, b] * s2
+        except Exception:
+            pass
+        theta[p] = th
+        cost_out[p] = cost
+        wsum[p] = ws
+    return theta, cov, cost_out, wsum
 
 
 # --------------------------------------------------------------------------- model fit
@@ -286,59 +439,67 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
         J[:, :, ig + 1] = Ys
         return bb + aa * S + th[:, ig:ig + 1] * Xs + th[:, ig + 1:ig + 2] * Ys, J
 
-    lam = np.full(n, 1e-2)
-    F, J = model_and_jac(theta)
-    res = Z - F
-    Wt = np.ones_like(Z)          # robust (Cauchy) pixel weights, from iteration 3 on
-    cost = (Wt * res * res).sum(1)
-    eye = np.eye(npar)[None]
-    for it in range(iterations):
-        if it >= 3 and ROBUST:
-            # Clutter in the patch (a clamp edge, the specimen's edge, a neighbour) must
-            # not pull the centre: down-weight pixels the model cannot explain.
-            sig = 1.4826 * np.median(np.abs(res), 1, keepdims=True) + 1e-3
-            Wt = 1.0 / (1.0 + (res / (4.0 * sig)) ** 2)
-            cost = (Wt * res * res).sum(1)
-        Jt = (J * Wt[..., None]).transpose(0, 2, 1)
-        JtJ = Jt @ J
-        Jtr = (Jt @ res[..., None])[..., 0]
-        D = np.einsum("nii->ni", JtJ) + 1e-12
-        Aug = JtJ + lam[:, None, None] * D[:, :, None] * eye
+    if gauss:
+        lam = np.full(n, 1e-2)
+        F, J = model_and_jac(theta)
+        res = Z - F
+        Wt = np.ones_like(Z)          # robust (Cauchy) pixel weights, from iteration 3 on
+        cost = (Wt * res * res).sum(1)
+        eye = np.eye(npar)[None]
+        for it in range(iterations):
+            if it >= 3 and ROBUST:
+                # Clutter in the patch (a clamp edge, the specimen's edge, a neighbour) must
+                # not pull the centre: down-weight pixels the model cannot explain.
+                sig = 1.4826 * np.median(np.abs(res), 1, keepdims=True) + 1e-3
+                Wt = 1.0 / (1.0 + (res / (4.0 * sig)) ** 2)
+                cost = (Wt * res * res).sum(1)
+            Jt = (J * Wt[..., None]).transpose(0, 2, 1)
+            JtJ = Jt @ J
+            Jtr = (Jt @ res[..., None])[..., 0]
+            D = np.einsum("nii->ni", JtJ) + 1e-12
+            Aug = JtJ + lam[:, None, None] * D[:, :, None] * eye
+            try:
+                step = np.linalg.solve(Aug, Jtr[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                step = np.zeros_like(theta)
+                for i in range(n):
+                    try:
+                        step[i] = np.linalg.solve(Aug[i], Jtr[i])
+                    except np.linalg.LinAlgError:
+                        pass
+            trial = theta + step
+            # Keep the ellipse positive definite and the centre inside the patch.
+            bad = (trial[:, 2] <= 0) | (trial[:, 4] <= 0) | \
+                  (trial[:, 2] * trial[:, 4] - trial[:, 3] ** 2 <= 0) | \
+                  (np.abs(trial[:, 0]) > half) | (np.abs(trial[:, 1]) > half)
+            F2, J2 = model_and_jac(np.where(bad[:, None], theta, trial))
+            res2 = Z - F2
+            cost2 = (Wt * res2 * res2).sum(1)
+            better = (cost2 < cost) & ~bad
+            theta[better] = trial[better]
+            res[better], J[better], cost[better] = res2[better], J2[better], cost2[better]
+            lam = np.where(better, lam * 0.3, lam * 10.0)
+            lam = np.clip(lam, 1e-7, 1e7)
+            if it >= 4 and np.all(np.abs(step[:, :2]) < 2e-3):
+                break
+        JtJ = (J * Wt[..., None]).transpose(0, 2, 1) @ J
+        s2 = cost / np.maximum(Wt.sum(1) - npar, 1)
         try:
-            step = np.linalg.solve(Aug, Jtr[..., None])[..., 0]
+            cov_full = np.linalg.inv(JtJ) * s2[:, None, None]
         except np.linalg.LinAlgError:
-            step = np.zeros_like(theta)
+            cov_full = np.full((n, npar, npar), np.nan)
             for i in range(n):
                 try:
-                    step[i] = np.linalg.solve(Aug[i], Jtr[i])
+                    cov_full[i] = np.linalg.inv(JtJ[i]) * s2[i]
                 except np.linalg.LinAlgError:
                     pass
-        trial = theta + step
-        # Keep the ellipse positive definite and the centre inside the patch.
-        bad = (trial[:, 2] <= 0) | (trial[:, 4] <= 0) | \
-              (trial[:, 2] * trial[:, 4] - trial[:, 3] ** 2 <= 0) | \
-              (np.abs(trial[:, 0]) > half) | (np.abs(trial[:, 1]) > half)
-        F2, J2 = model_and_jac(np.where(bad[:, None], theta, trial))
-        res2 = Z - F2
-        cost2 = (Wt * res2 * res2).sum(1)
-        better = (cost2 < cost) & ~bad
-        theta[better] = trial[better]
-        res[better], J[better], cost[better] = res2[better], J2[better], cost2[better]
-        lam = np.where(better, lam * 0.3, lam * 10.0)
-        lam = np.clip(lam, 1e-7, 1e7)
-        if it >= 4 and np.all(np.abs(step[:, :2]) < 2e-3):
-            break
-    JtJ = (J * Wt[..., None]).transpose(0, 2, 1) @ J
-    s2 = cost / np.maximum(Wt.sum(1) - npar, 1)
-    try:
-        cov_full = np.linalg.inv(JtJ) * s2[:, None, None]
-    except np.linalg.LinAlgError:
-        cov_full = np.full((n, npar, npar), np.nan)
-        for i in range(n):
-            try:
-                cov_full[i] = np.linalg.inv(JtJ[i]) * s2[i]
-            except np.linalg.LinAlgError:
-                pass
+    else:
+        theta, cov2, cost, wsum = _lm_disc(np.ascontiguousarray(Z), np.ascontiguousarray(theta),
+                                           X.astype(float), Y.astype(float), float(half),
+                                           int(iterations))
+        cov_full = np.zeros((n, npar, npar))
+        cov_full[:, :2, :2] = cov2
+        Wt = np.broadcast_to(wsum[:, None] / m, (n, m))
     cov = cov_full[:, :2, :2]
     # Thin ellipses (a pin seen at a grazing angle) are fitted less reliably than the
     # noise alone says (partial self-occlusion, sub-pixel minor axis): inflate.
@@ -360,6 +521,45 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
         (radius > 0.3) & (radius < 3.0 * radius_px + 2) & (amp > 3 * rms)
     uv = np.stack([c[:, 0] + theta[:, 0], c[:, 1] + theta[:, 1]], 1)
     return Detections(uv, cov, sign * amp, radius, rms, ok)
+
+
+def seed_points(image: np.ndarray, radius_px: float, polarity: str, k_sigma: float = 8.0,
+                roi: tuple[int, int, int, int] | None = None, noise: float | None = None,
+                near: np.ndarray | None = None, near_radius: np.ndarray | float | None = None
+                ) -> np.ndarray:
+    """The fast detector alone: band-pass extrema (N, 2) px with a parabolic sub-pixel
+    correction (~0.1 px), optionally only those within ``near_radius`` of ``near``."""
+    sub, x0, y0 = _crop(np.asarray(image, np.float32), roi)
+    if sub.shape[0] < 5 or sub.shape[1] < 5:
+        return np.zeros((0, 2))
+    resp = bandpass(sub, radius_px)
+    sig = noise if noise is not None else noise_level(resp)
+    sign = 1.0 if polarity == "bright" else -1.0
+    seeds, _ = find_seeds(resp, radius_px, k_sigma * sig, sign)
+    if len(seeds) == 0:
+        return seeds
+    if near is not None:
+        nr = np.asarray(near, float).reshape(-1, 2) - [x0, y0]
+        rad = np.broadcast_to(np.asarray(near_radius if near_radius is not None else np.inf,
+                                         float), (len(nr),))
+        d = np.linalg.norm(seeds[:, None, :] - nr[None, :, :], axis=2)
+        seeds = seeds[(d <= rad[None, :] + 1.5).any(1)]
+    h, w = resp.shape
+    c = seeds.astype(int)
+    inner = (c[:, 0] > 0) & (c[:, 0] < w - 1) & (c[:, 1] > 0) & (c[:, 1] < h - 1)
+    out = seeds.astype(float)
+    if inner.any():
+        ci = c[inner]
+        r = sign * resp
+        f0 = r[ci[:, 1], ci[:, 0]]
+        for axis, (du, dv) in enumerate(((1, 0), (0, 1))):
+            fp = r[ci[:, 1] + dv, ci[:, 0] + du]
+            fm = r[ci[:, 1] - dv, ci[:, 0] - du]
+            den = fp - 2 * f0 + fm
+            with np.errstate(divide="ignore", invalid="ignore"):
+                off = np.where(den < 0, 0.5 * (fm - fp) / den, 0.0)
+            out[inner, axis] += np.clip(off, -0.5, 0.5)
+    return out + [x0, y0]
 
 
 def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),

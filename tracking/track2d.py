@@ -27,7 +27,7 @@ from scipy.optimize import linear_sum_assignment
 
 from softscope.errors import InputError
 from tracking.detect import (DetectorConfig, Detections, bandpass, detect, estimate_radius,
-                             noise_level)
+                             fit_pins, noise_level, seed_points)
 
 # Per pin-frame flags (bit field).
 MISSED = 1        # no detection assigned in this frame (values are NaN)
@@ -234,7 +234,7 @@ class PinTracker:
         (never beyond 0.45 of the distance to a neighbour) accepts them."""
         cfg = self.config
         base = cfg.gate_px + cfg.gate_growth_px * self.gap
-        wide = base + np.linalg.norm(self.vel, axis=1) + 2 * cfg.gate_px
+        wide = base + np.linalg.norm(self.vel, axis=1) + cfg.gate_px
         d = np.full(self.n_pins, np.inf)
         if self.n_pins > 1:
             nb = np.linalg.norm(np.diff(pred, axis=0), axis=1)
@@ -256,74 +256,83 @@ class PinTracker:
         pred = self.pos + self.vel
         wide, _ = self._gates(pred)
         roi = self._roi(pred, wide, image.shape)
-        det = detect(image, self.cfg_det, roi=roi, noise=self.noise, near=pred,
-                     near_radius=wide)
+        seeds = seed_points(image, self.radius, self.polarity, self.cfg_det.k_sigma, roi,
+                            self.noise, pred, wide)
         flags = np.zeros(P, np.uint8)
         uv = np.full((P, 2), np.nan)
         cov = np.full((P, 2, 2), np.nan)
         n_rej = 0
-        if len(det):
-            rr = det.radius[None, :] / self.ref_radius[:, None]
-            aa = np.abs(det.amplitude)[None, :] / self.ref_amp[:, None]
-            # Unseen for longer -> its last look is older: widen the tolerance with the gap.
-            tol = ((1 + self.config.radius_tolerance) * (1 + 0.25 * self.gap))[:, None]
-            plausible = (rr > 1 / tol) & (rr < tol) & (aa > 0.4 / tol) & (aa < 2.5 * tol)
-            D = np.linalg.norm(pred[:, None, :] - det.uv[None, :, :], axis=2)
-            # Pass 1: confident matches -> innovation field along the edge.
-            Dp = np.where(plausible, D, np.inf)
-            j1 = np.argmin(Dp, 1)
-            d1 = Dp[np.arange(P), j1]
-            conf = np.isfinite(d1) & (d1 < wide) & (np.argmin(Dp[:, j1], 0) == np.arange(P))
-            if Dp.shape[1] > 1:
-                d2 = np.partition(Dp, 1, axis=1)[:, 1]
-                conf &= d2 > 2.0 * d1 + 1.0
-            if Dp.shape[0] > 1:
-                col = Dp[:, j1]
-                t2 = np.partition(col, 1, axis=0)[1]
-                conf &= t2 > 2.0 * d1 + 1.0
+        fitted: dict[int, tuple[np.ndarray, float, float]] = {}
+        if len(seeds):
+            # Pass 1: confident matches (mutual nearest, no rival near) -> the innovation
+            # field along the edge, interpolated to every track.
+            D = np.linalg.norm(pred[:, None, :] - seeds[None, :, :], axis=2)
+            j1 = np.argmin(D, 1)
+            d1 = D[np.arange(P), j1]
+            conf = (d1 < wide) & (np.argmin(D[:, j1], 0) == np.arange(P))
+            if D.shape[1] > 1:
+                conf &= np.partition(D, 1, axis=1)[:, 1] > 2.0 * d1 + 1.0
+            if D.shape[0] > 1:
+                conf &= np.partition(D[:, j1], 1, axis=0)[1] > 2.0 * d1 + 1.0
             idx = np.where(conf)[0]
             if len(idx) >= 2:
-                inn = det.uv[j1[idx]] - pred[idx]
-                corr = np.stack([np.interp(np.arange(P), idx, inn[:, k]) for k in range(2)], 1)
-                pred = pred + corr
+                inn = seeds[j1[idx]] - pred[idx]
+                pred = pred + np.stack([np.interp(np.arange(P), idx, inn[:, k])
+                                        for k in range(2)], 1)
             elif len(idx) == 1:
-                pred = pred + (det.uv[j1[idx[0]]] - pred[idx[0]])
+                pred = pred + (seeds[j1[idx[0]]] - pred[idx[0]])
             _, gate = self._gates(pred)
             # Pass 2: optimal assignment within tight gates around the corrected predictions.
-            D = np.linalg.norm(pred[:, None, :] - det.uv[None, :, :], axis=2)
-            within = D <= gate[:, None]
-            n_rej = int(((within & ~plausible).any(0) & ~(within & plausible).any(0)).sum())
-            flags[(within & ~plausible).any(1) & ~(within & plausible).any(1)] |= REJECTED
-            ok = within & plausible
-            # A detection confidently matched in pass 1 belongs to that track alone.
-            for i in idx:
+            D = np.linalg.norm(pred[:, None, :] - seeds[None, :, :], axis=2)
+            ok = D <= gate[:, None] + 0.5
+            for i in idx:  # a confidently matched seed belongs to that track alone
                 keep_i = ok[i, j1[i]]
                 ok[:, j1[i]] = False
                 ok[i, j1[i]] = keep_i
             big = 1e6
-            C = np.where(ok, D, big)
-            rows, cols = linear_sum_assignment(C)
-            sel = C[rows, cols] < big
+            rows, cols = linear_sum_assignment(np.where(ok, D, big))
+            sel = np.where(ok, D, big)[rows, cols] < big
             rows, cols = rows[sel], cols[sel]
-            # Competition: another plausible detection almost as close -> ambiguous.
             for r_, c_ in zip(rows, cols):
-                others = np.where(ok[r_] & (np.arange(len(det)) != c_))[0]
+                others = np.where(ok[r_] & (np.arange(len(seeds)) != c_))[0]
                 if len(others) and D[r_, others].min() < 1.5 * D[r_, c_] + 1.0:
                     flags[r_] |= AMBIGUOUS
-            # Order along the edge: consecutive assigned pins must keep their order.
-            assigned = dict(zip(rows.tolist(), cols.tolist()))
-            ids = sorted(assigned)
-            for a, b in zip(ids[:-1], ids[1:]):
-                e = pred[b] - pred[a]
-                if np.dot(det.uv[assigned[b]] - det.uv[assigned[a]], e) <= 0:
-                    flags[a] |= AMBIGUOUS
-                    flags[b] |= AMBIGUOUS
-                    assigned[a] = assigned[b] = -1
-            for r_, c_ in assigned.items():
-                if c_ < 0:
-                    continue
-                uv[r_] = det.uv[c_]
-                cov[r_] = det.cov[c_]
+            # The model fit, only for the chosen seeds (what keeps tracking fast).
+            if len(rows):
+                det = fit_pins(image, seeds[cols], self.radius, self.polarity,
+                               self.cfg_det.model, self.cfg_det.iterations,
+                               self.cfg_det.model_sigma_px)
+                tol = (1 + self.config.radius_tolerance) * (1 + 0.25 * self.gap[rows])
+                rr = det.radius / self.ref_radius[rows]
+                aa = np.abs(det.amplitude) / self.ref_amp[rows]
+                dd = np.linalg.norm(det.uv - pred[rows], axis=1)
+                good = det.ok & (rr > 1 / tol) & (rr < tol) & (aa > 0.4 / tol) & \
+                    (aa < 2.5 * tol) & (dd <= gate[rows] + 1.0)
+                n_rej = int((~good).sum())
+                flags[rows[~good]] |= REJECTED
+                # Two tracks on one pin (seeds converged together): neither is trusted.
+                if good.sum() > 1:
+                    gi = np.where(good)[0]
+                    dm = np.linalg.norm(det.uv[gi, None] - det.uv[None, gi], axis=2)
+                    np.fill_diagonal(dm, np.inf)
+                    dup = gi[(dm < max(1.0, 0.5 * self.radius)).any(1)]
+                    good[dup] = False
+                    flags[rows[dup]] |= AMBIGUOUS
+                for k in np.where(good)[0]:
+                    fitted[int(rows[k])] = (det.uv[k], det.cov[k], float(det.radius[k]),
+                                            float(abs(det.amplitude[k])))
+            # Order along the edge: consecutive accepted pins must keep their order.
+            ids = sorted(fitted)
+            for a_, b_ in zip(ids[:-1], ids[1:]):
+                if np.dot(fitted[b_][0] - fitted[a_][0], pred[b_] - pred[a_]) <= 0:
+                    flags[a_] |= AMBIGUOUS
+                    flags[b_] |= AMBIGUOUS
+                    fitted[a_] = fitted[b_] = None
+            for r_, v in fitted.items():
+                if v is not None:
+                    uv[r_], cov[r_] = v[0], v[1]
+                    self.ref_radius[r_], self.ref_amp[r_] = v[2], v[3]
+        det_count = len(seeds)
         seen = np.isfinite(uv[:, 0])
         innov = np.linalg.norm(uv[seen] - pred[seen], axis=1)
         a = self.config.velocity_smoothing
@@ -337,12 +346,6 @@ class PinTracker:
                 self.vel[~seen, k] = np.interp(np.where(~seen)[0], si, self.vel[si, k])
         self.pos[seen] = uv[seen]
         self.pos[~seen] = pred[~seen]
-        # The pin's look changes slowly as the surface turns (foreshortening, shading):
-        # compare each detection with the pin's last accepted one, not with frame 0.
-        if len(det):
-            jj = np.array([assigned.get(int(i), -1) for i in np.where(seen)[0]], int)
-            self.ref_radius[seen] = det.radius[jj]
-            self.ref_amp[seen] = np.abs(det.amplitude[jj])
         self.gap[seen] = 0
         self.gap[~seen] += 1
         flags[~seen] |= MISSED
@@ -351,7 +354,7 @@ class PinTracker:
             x0, y0, x1, y1 = roi
             self.noise = noise_level(bandpass(image[y0:y1, x0:x1], self.radius))
         q = np.zeros((), QUALITY_DTYPE)
-        q["frame"], q["n_detections"], q["n_tracked"] = frame, len(det), int(seen.sum())
+        q["frame"], q["n_detections"], q["n_tracked"] = frame, det_count, int(seen.sum())
         q["n_missed"] = int((~seen).sum())
         q["n_ambiguous"] = int(((flags & AMBIGUOUS) > 0).sum())
         q["n_rejected"] = n_rej
