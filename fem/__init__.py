@@ -1,0 +1,27 @@
+"""fem: a fast, verified large-deformation finite-element core.
+
+Mesh -> regions -> material -> element kernels -> assembly -> Newton / Newmark solve::
+
+    from fem import box_mesh, Model, NeoHookean, Box, History
+    model = Model(box_mesh(50, 25, 3, 20, 6, 4), NeoHookean(), E=1e3)        # Pa
+    model.add_region(Box(center_x=40, half_x=10), E=1e6)                     # stiff box
+    model.clamp("x0")
+    model.prescribe("x1", ux=0, uy=0, uz=30, history=History.ramp())         # mm
+    sol = model.solve_static(times=np.linspace(0.1, 1, 10), keypoints=[[40, 0, 3]])
+    sol.keypoints[-1]        # displacement (mm) of the key point at full lift
+    sol.reactions["prescribed:x1"][-1]   # force on the lifted face (N)
+"""
+
+from fem.element import locate_points
+from fem.materials import (CompressibleNeoHookean, Material, NeoHookean, SaintVenantKirchhoff,
+                           Viscoelastic, make_material)
+from fem.mesh import Mesh, box_mesh, read_mesh, write_mesh
+from fem.model import ConvergenceError, History, Model, Solution
+from fem.regions import Box, Layer, RevolvedShape, Shape, blend_modulus, make_shape
+
+__all__ = [
+    "Box", "CompressibleNeoHookean", "ConvergenceError", "History", "Layer", "Material",
+    "Mesh", "Model", "NeoHookean", "RevolvedShape", "SaintVenantKirchhoff", "Shape",
+    "Solution", "Viscoelastic", "blend_modulus", "box_mesh", "locate_points", "make_material",
+    "make_shape", "read_mesh", "write_mesh",
+]

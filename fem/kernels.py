@@ -1,0 +1,299 @@
+"""Element kernels: internal forces and tangent stiffness of hex8 cells, and the
+mean-dilatation volumetric terms. The hot loops are compiled with numba (cached on disk);
+the material laws stay in numpy (fem.materials) so they read like their equations.
+
+Layouts: dNdX (C, Q, 8, 3); dV (C, Q); P (C, Q, 3, 3); A (C, Q, 3, 3, 3, 3);
+element vectors (C, 24) and matrices (C, 24, 24) with local dof = 3 * node + component.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange  # noqa: F401
+
+
+@njit(cache=True)
+def deformation_gradient(u_e, dNdX):
+    """F (C, Q, 3, 3) from element displacements u_e (C, 8, 3)."""
+    C, Q = dNdX.shape[0], dNdX.shape[1]
+    F = np.zeros((C, Q, 3, 3))
+    for c in range(C):
+        for q in range(Q):
+            for i in range(3):
+                for J in range(3):
+                    s = 0.0
+                    for a in range(8):
+                        s += u_e[c, a, i] * dNdX[c, q, a, J]
+                    F[c, q, i, J] = s + (1.0 if i == J else 0.0)
+    return F
+
+
+@njit(cache=True)
+def element_force_stiffness(dNdX, dV, P, A, fe, Ke):
+    """Add sum_q dV (P : grad N) to fe (C, 24) and dV grad N : A : grad N to Ke (C, 24, 24).
+
+    Only the upper block triangle is computed, then mirrored (A has the major symmetry).
+    """
+    C, Q = dNdX.shape[0], dNdX.shape[1]
+    T = np.empty((8, 3, 3, 3))
+    for c in range(C):
+        for q in range(Q):
+            w = dV[c, q]
+            for a in range(8):
+                for i in range(3):
+                    s = 0.0
+                    for J in range(3):
+                        s += P[c, q, i, J] * dNdX[c, q, a, J]
+                    fe[c, 3 * a + i] += w * s
+            # T[a, i, k, L] = sum_J dN[a, J] A[i, J, k, L]
+            for a in range(8):
+                for i in range(3):
+                    for k in range(3):
+                        for L in range(3):
+                            s = 0.0
+                            for J in range(3):
+                                s += dNdX[c, q, a, J] * A[c, q, i, J, k, L]
+                            T[a, i, k, L] = w * s
+            for a in range(8):
+                for b in range(a, 8):
+                    for i in range(3):
+                        for k in range(3):
+                            s = 0.0
+                            for L in range(3):
+                                s += T[a, i, k, L] * dNdX[c, q, b, L]
+                            Ke[c, 3 * a + i, 3 * b + k] += s
+        for a in range(8):
+            for b in range(a + 1, 8):
+                for i in range(3):
+                    for k in range(3):
+                        Ke[c, 3 * b + k, 3 * a + i] = Ke[c, 3 * a + i, 3 * b + k]
+
+
+@njit(cache=True)
+def cell_dilatation(F, dV, volume):
+    """theta (C,) = (sum_q det F dV) / V, and min det F (C,) for inversion checks."""
+    C, Q = F.shape[0], F.shape[1]
+    theta = np.zeros(C)
+    jmin = np.full(C, np.inf)
+    for c in range(C):
+        v = 0.0
+        for q in range(Q):
+            f = F[c, q]
+            d = (f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
+                 - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
+                 + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]))
+            v += d * dV[c, q]
+            if d < jmin[c]:
+                jmin[c] = d
+        theta[c] = v / volume[c]
+    return theta, jmin
+
+
+@njit(cache=True)
+def volumetric_force_stiffness(F, dNdX, dV, volume, p_force, p_geo, ddU, fe, Ke, g_out,
+                               want_K):
+    """Add the mean-dilatation terms: fe += p_force g, Ke += U''/V g g^T + p_geo H_v.
+
+    g_ai = dv/du_ai = sum_q J dN_a/dx_i dV; H_v = d^2 v / du du
+    = sum_q J (dN_a/dx_i dN_b/dx_k - dN_a/dx_k dN_b/dx_i) dV. p_force = U'(theta) (C,);
+    p_geo (C,) the three-field pressure iterate; ddU = U''(theta) (C,). g is written to
+    g_out (C, 24).
+    """
+    C, Q = F.shape[0], F.shape[1]
+    g = np.zeros(24)
+    dNdx = np.empty((8, 3))
+    Finv = np.empty((3, 3))
+    for c in range(C):
+        g[:] = 0.0
+        p = p_geo[c]
+        for q in range(Q):
+            f = F[c, q]
+            det = (f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
+                   - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
+                   + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]))
+            inv = 1.0 / det
+            Finv[0, 0] = (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1]) * inv
+            Finv[0, 1] = (f[0, 2] * f[2, 1] - f[0, 1] * f[2, 2]) * inv
+            Finv[0, 2] = (f[0, 1] * f[1, 2] - f[0, 2] * f[1, 1]) * inv
+            Finv[1, 0] = (f[1, 2] * f[2, 0] - f[1, 0] * f[2, 2]) * inv
+            Finv[1, 1] = (f[0, 0] * f[2, 2] - f[0, 2] * f[2, 0]) * inv
+            Finv[1, 2] = (f[0, 2] * f[1, 0] - f[0, 0] * f[1, 2]) * inv
+            Finv[2, 0] = (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]) * inv
+            Finv[2, 1] = (f[0, 1] * f[2, 0] - f[0, 0] * f[2, 1]) * inv
+            Finv[2, 2] = (f[0, 0] * f[1, 1] - f[0, 1] * f[1, 0]) * inv
+            # spatial gradients dN/dx = dN/dX F^-1
+            for a in range(8):
+                for i in range(3):
+                    s = 0.0
+                    for J in range(3):
+                        s += dNdX[c, q, a, J] * Finv[J, i]
+                    dNdx[a, i] = s
+            w = det * dV[c, q]
+            for a in range(8):
+                for i in range(3):
+                    g[3 * a + i] += w * dNdx[a, i]
+            if want_K:
+                pw = p * w
+                for a in range(8):
+                    for i in range(3):
+                        for b in range(8):
+                            for k in range(3):
+                                Ke[c, 3 * a + i, 3 * b + k] += pw * (
+                                    dNdx[a, i] * dNdx[b, k] - dNdx[a, k] * dNdx[b, i])
+        for r in range(24):
+            fe[c, r] += p_force[c] * g[r]
+            g_out[c, r] = g[r]
+        if want_K:
+            s = ddU[c] / volume[c]
+            for r in range(24):
+                for t in range(24):
+                    Ke[c, r, t] += s * g[r] * g[t]
+
+
+@njit(cache=True)
+def scatter_add(values, index, out):
+    """out[index[j]] += values[j] for index >= 0 (assembly into a fixed CSR pattern)."""
+    for j in range(values.size):
+        t = index[j]
+        if t >= 0:
+            out[t] += values[j]
+
+
+@njit(cache=True)
+def scatter_vec(fe, dofs, out):
+    """Assemble element vectors fe (C, 24) at global dofs (C, 24)."""
+    C = fe.shape[0]
+    for c in range(C):
+        for r in range(24):
+            out[dofs[c, r]] += fe[c, r]
+
+
+@njit(cache=True)
+def _inv3(f, out):
+    det = (f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
+           - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
+           + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]))
+    inv = 1.0 / det
+    out[0, 0] = (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1]) * inv
+    out[0, 1] = (f[0, 2] * f[2, 1] - f[0, 1] * f[2, 2]) * inv
+    out[0, 2] = (f[0, 1] * f[1, 2] - f[0, 2] * f[1, 1]) * inv
+    out[1, 0] = (f[1, 2] * f[2, 0] - f[1, 0] * f[2, 2]) * inv
+    out[1, 1] = (f[0, 0] * f[2, 2] - f[0, 2] * f[2, 0]) * inv
+    out[1, 2] = (f[0, 2] * f[1, 0] - f[0, 0] * f[1, 2]) * inv
+    out[2, 0] = (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]) * inv
+    out[2, 1] = (f[0, 1] * f[2, 0] - f[0, 0] * f[2, 1]) * inv
+    out[2, 2] = (f[0, 0] * f[1, 1] - f[0, 1] * f[1, 0]) * inv
+    return det
+
+
+@njit(cache=True, fastmath=True)
+def neo_hooke_mixed(u_e, dNdX, dV, volume, mu, bulk, p_geo, fe, Ke, g_out, theta_out,
+                    jmin_out, want_K, index, data, keep_Ke):
+    """Fused kernel: decoupled Neo-Hookean (isochoric) + mean-dilatation volumetric part.
+
+    Isochoric: psi = mu/2 (J^-2/3 I1 - 3). Per node a with reference gradient G_a, spatial
+    gradient s_a = F^-T G_a and FG_a = F G_a, the 3x3 block of the isochoric tangent is
+    c [d_ik G_a.G_b - 2/3 (FG_ai s_bk + s_ai FG_bk) + 2/9 I1 s_ai s_bk + I1/3 s_ak s_bi],
+    c = mu J^-2/3 dV; the volumetric geometric block is p_geo J (s_ai s_bk - s_ak s_bi) dV.
+    After the quadrature loop: theta = v/V, the force pressure (three-field, quadratic
+    U = K/2 (theta - 1)^2) is K (theta - 1), and K/V g g^T is added.
+    p_geo is the pressure iterate of the three-field Newton (FElupe's Q1/P0 iteration),
+    which keeps Newton quadratic from a poor first guess.
+    """
+    C, Q = dNdX.shape[0], dNdX.shape[1]
+    F = np.empty((3, 3))
+    Fi = np.empty((3, 3))
+    s = np.empty((8, 3))
+    FG = np.empty((8, 3))
+    X = np.empty((8, 3))
+    Y = np.empty((8, 3))
+    g = np.empty(24)
+    Kc = np.empty((24, 24))
+    for c in range(C):
+        g[:] = 0.0
+        Kc[:, :] = 0.0
+        v = 0.0
+        jmin = np.inf
+        for q in range(Q):
+            for i in range(3):
+                for J in range(3):
+                    acc = 1.0 if i == J else 0.0
+                    for a in range(8):
+                        acc += u_e[c, a, i] * dNdX[c, q, a, J]
+                    F[i, J] = acc
+            det = _inv3(F, Fi)
+            if det < jmin:
+                jmin = det
+            if det <= 0.0:
+                continue
+            w = dV[c, q]
+            I1 = 0.0
+            for i in range(3):
+                for J in range(3):
+                    I1 += F[i, J] * F[i, J]
+            for a in range(8):
+                for i in range(3):
+                    acc_s = 0.0
+                    acc_f = 0.0
+                    for J in range(3):
+                        acc_s += dNdX[c, q, a, J] * Fi[J, i]
+                        acc_f += F[i, J] * dNdX[c, q, a, J]
+                    s[a, i] = acc_s
+                    FG[a, i] = acc_f
+            cf = mu[c] * det ** (-2.0 / 3.0) * w
+            wJ = w * det
+            for a in range(8):
+                for i in range(3):
+                    fe[c, 3 * a + i] += cf * (FG[a, i] - I1 / 3.0 * s[a, i])
+                    g[3 * a + i] += wJ * s[a, i]
+            v += wJ
+            if want_K:
+                # block_ik = ck GG_ab d_ik + X_ai s_bk + Y_ai FG_bk + gm s_ak s_bi with
+                # X = bt s - 2/3 ck FG, Y = -2/3 ck s, bt = 2/9 ck I1 + pg, gm = ck I1/3 - pg
+                ck = cf
+                pg = p_geo[c] * wJ
+                bt = 2.0 / 9.0 * ck * I1 + pg
+                gm = ck * I1 / 3.0 - pg
+                for a in range(8):
+                    for i in range(3):
+                        X[a, i] = bt * s[a, i] - 2.0 / 3.0 * ck * FG[a, i]
+                        Y[a, i] = -2.0 / 3.0 * ck * s[a, i]
+                for a in range(8):
+                    for b in range(a, 8):
+                        gab = ck * (dNdX[c, q, a, 0] * dNdX[c, q, b, 0]
+                                    + dNdX[c, q, a, 1] * dNdX[c, q, b, 1]
+                                    + dNdX[c, q, a, 2] * dNdX[c, q, b, 2])
+                        for i in range(3):
+                            xi = X[a, i]
+                            yi = Y[a, i]
+                            sbi = gm * s[b, i]
+                            for k in range(3):
+                                Kc[3 * a + i, 3 * b + k] += (xi * s[b, k] + yi * FG[b, k]
+                                                             + sbi * s[a, k])
+                            Kc[3 * a + i, 3 * b + i] += gab
+        jmin_out[c] = jmin
+        theta = v / volume[c]
+        theta_out[c] = theta
+        p_force = bulk[c] * (theta - 1.0)
+        for r in range(24):
+            fe[c, r] += p_force * g[r]
+            g_out[c, r] = g[r]
+        if want_K:
+            sK = bulk[c] / volume[c]
+            for r in range(24):
+                for t in range(r - r % 3, 24):
+                    Kc[r, t] += sK * g[r] * g[t]
+            # mirror the upper block triangle, then scatter into the CSR data
+            for r in range(24):
+                for t in range(r - r % 3, 24):
+                    Kc[t, r] = Kc[r, t]
+            base = c * 576
+            for r in range(24):
+                for t in range(24):
+                    j = index[base + 24 * r + t]
+                    if j >= 0:
+                        data[j] += Kc[r, t]
+            if keep_Ke:
+                for r in range(24):
+                    for t in range(24):
+                        Ke[c, r, t] = Kc[r, t]

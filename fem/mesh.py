@@ -1,0 +1,226 @@
+"""Hexahedral meshes: structured boxes with named node sets, and import of a user's mesh.
+
+Node order of a hex8 cell is VTK's: the bottom face (z-) counter-clockwise seen from
+above, then the top face in the same order::
+
+      7-------6
+     /|      /|        zeta
+    4-------5 |         |  eta
+    | 3-----|-2         | /
+    |/      |/          |/
+    0-------1           +---- xi
+
+Coordinates are in mm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from softscope.errors import InputError
+
+# Local faces of a hex8 (outward normal by the right-hand rule), VTK numbering.
+HEX_FACES = np.array([
+    [0, 3, 2, 1],  # z-
+    [4, 5, 6, 7],  # z+
+    [0, 1, 5, 4],  # y-
+    [2, 3, 7, 6],  # y+
+    [0, 4, 7, 3],  # x-
+    [1, 2, 6, 5],  # x+
+])
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A hex8 mesh.
+
+    Parameters
+    ----------
+    points : (N, 3) float, mm.
+    cells : (C, 8) int, VTK hex8 order.
+    node_sets : name -> (k,) int node indices (e.g. "x0", "x1", "y0", "z1", "edge_y0_z1").
+    """
+
+    points: np.ndarray
+    cells: np.ndarray
+    node_sets: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        pts = np.ascontiguousarray(self.points, dtype=float)
+        cells = np.ascontiguousarray(self.cells, dtype=np.int64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise InputError(f"mesh points must have shape (N, 3), got {pts.shape}")
+        if cells.ndim != 2 or cells.shape[1] != 8:
+            raise InputError(f"mesh cells must be hex8 with shape (C, 8), got {cells.shape}")
+        if cells.size and (cells.min() < 0 or cells.max() >= len(pts)):
+            raise InputError("mesh cells reference nodes that do not exist")
+        pts.setflags(write=False)
+        cells.setflags(write=False)
+        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "cells", cells)
+        sets = {k: np.asarray(v, dtype=np.int64) for k, v in self.node_sets.items()}
+        object.__setattr__(self, "node_sets", sets)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.points)
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.cells)
+
+    def node_set(self, name: str) -> np.ndarray:
+        try:
+            return self.node_sets[name]
+        except KeyError:
+            raise InputError(f"mesh has no node set {name!r}; it has: "
+                             f"{', '.join(sorted(self.node_sets))}") from None
+
+    def nodes_where(self, mask_fn) -> np.ndarray:
+        """Indices of nodes whose coordinates satisfy ``mask_fn(points) -> bool (N,)``."""
+        return np.flatnonzero(mask_fn(self.points))
+
+    def centroids(self) -> np.ndarray:
+        """(C, 3) cell centroids, mm."""
+        return self.points[self.cells].mean(axis=1)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.points.min(axis=0), self.points.max(axis=0)
+
+    def boundary_quads(self) -> tuple[np.ndarray, np.ndarray]:
+        """Boundary faces: (F, 4) node indices (outward orientation) and (F,) owning cell."""
+        faces = self.cells[:, HEX_FACES].reshape(-1, 4)
+        owner = np.repeat(np.arange(self.n_cells), 6)
+        key = np.sort(faces, axis=1)
+        _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        outer = counts[inv.ravel()] == 1
+        return faces[outer], owner[outer]
+
+    def boundary_triangles(self) -> np.ndarray:
+        """(2F, 3) outward triangles of the boundary quads (each quad split on its 0-2 diagonal)."""
+        q, _ = self.boundary_quads()
+        return np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+
+    def with_sets(self, **sets: np.ndarray) -> "Mesh":
+        ns = dict(self.node_sets)
+        ns.update(sets)
+        return Mesh(self.points, self.cells, ns)
+
+
+def _add_box_sets(points: np.ndarray, tol: float) -> dict[str, np.ndarray]:
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    sets: dict[str, np.ndarray] = {}
+    on: dict[str, np.ndarray] = {}
+    for ax, a in enumerate("xyz"):
+        on[f"{a}0"] = np.abs(points[:, ax] - lo[ax]) < tol
+        on[f"{a}1"] = np.abs(points[:, ax] - hi[ax]) < tol
+    for k, m in on.items():
+        sets[k] = np.flatnonzero(m)
+    names = list(on)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if a[0] == b[0]:
+                continue
+            m = on[a] & on[b]
+            if m.any():
+                sets[f"edge_{a}_{b}"] = np.flatnonzero(m)
+    sets["all"] = np.arange(len(points))
+    return sets
+
+
+def box_mesh(L: float, B: float, H: float, nx: int, ny: int, nz: int,
+             origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
+             x_breaks: np.ndarray | None = None) -> Mesh:
+    """A structured hex8 box [0, L] x [0, B] x [0, H] (mm) of nx x ny x nz cells.
+
+    Node sets: faces ``x0 x1 y0 y1 z0 z1`` (e.g. ``x0`` is the face x = 0), edges
+    ``edge_y0_z1`` (the top edge at y = 0) and so on, and ``all``.
+    ``x_breaks`` optionally gives the nx+1 x-coordinates of the node planes (graded meshes).
+    """
+    for name, v in dict(L=L, B=B, H=H).items():
+        if not np.isfinite(v) or v <= 0:
+            raise InputError(f"box_mesh: {name} must be a positive length in mm, got {v}")
+    for name, v in dict(nx=nx, ny=ny, nz=nz).items():
+        if int(v) != v or v < 1:
+            raise InputError(f"box_mesh: {name} must be a positive integer, got {v}")
+    nx, ny, nz = int(nx), int(ny), int(nz)
+    xs = np.linspace(0.0, L, nx + 1) if x_breaks is None else np.asarray(x_breaks, float)
+    if len(xs) != nx + 1 or np.any(np.diff(xs) <= 0):
+        raise InputError("box_mesh: x_breaks must be nx+1 increasing coordinates")
+    ys = np.linspace(0.0, B, ny + 1)
+    zs = np.linspace(0.0, H, nz + 1)
+    # Node numbering: z fastest, then y, then x. Slices of constant x are contiguous, which
+    # keeps the tangent's bandwidth small along the beam's long axis.
+    X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")
+    points = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1) + np.asarray(origin, float)
+
+    def nid(i, j, k):
+        return (i * (ny + 1) + j) * (nz + 1) + k
+
+    i, j, k = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
+    i, j, k = i.ravel(), j.ravel(), k.ravel()
+    cells = np.stack([
+        nid(i, j, k), nid(i + 1, j, k), nid(i + 1, j + 1, k), nid(i, j + 1, k),
+        nid(i, j, k + 1), nid(i + 1, j, k + 1), nid(i + 1, j + 1, k + 1), nid(i, j + 1, k + 1),
+    ], axis=1)
+    tol = 1e-9 * max(L, B, H)
+    return Mesh(points, cells, _add_box_sets(points - np.asarray(origin, float), tol))
+
+
+def read_mesh(path: str | Path) -> Mesh:
+    """Read a user's hex8 mesh with meshio (VTK, VTU, Gmsh, Abaqus .inp, ...).
+
+    Point sets stored in the file become node sets; face sets ``x0 .. z1`` are added
+    from the bounding box for convenience.
+    """
+    import meshio
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"mesh file {path} does not exist")
+    try:
+        m = meshio.read(path)
+    except Exception as exc:  # meshio raises many types for bad files
+        raise InputError(f"cannot read mesh file {path}: {exc}") from None
+    hexes = [c.data for c in m.cells if c.type in ("hexahedron", "hexahedron8")]
+    if not hexes:
+        kinds = sorted({c.type for c in m.cells})
+        raise InputError(f"mesh file {path} holds no hex8 cells (it has: {', '.join(kinds)})")
+    cells = np.concatenate(hexes)
+    points = np.asarray(m.points, float)
+    if points.shape[1] == 2:
+        raise InputError(f"mesh file {path} is two-dimensional; softscope needs a 3D hex mesh")
+    used = np.unique(cells)
+    remap = -np.ones(len(points), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    points, cells = points[used], remap[cells]
+    # Fix inverted cells (negative Jacobian) by mirroring their node order.
+    from fem.element import hex8_dN
+
+    dN = hex8_dN(np.zeros((1, 3)))[0]  # (8, 3) at the centre
+    J = np.einsum("cai,aj->cij", points[cells], dN)
+    neg = np.linalg.det(J) < 0
+    if neg.any():
+        cells = cells.copy()
+        cells[neg] = cells[neg][:, [0, 3, 2, 1, 4, 7, 6, 5]]
+    span = np.ptp(points, axis=0).max()
+    sets = _add_box_sets(points, 1e-6 * span)
+    for name, idx in (m.point_sets or {}).items():
+        idx = remap[np.asarray(idx, dtype=np.int64)]
+        sets[name] = idx[idx >= 0]
+    return Mesh(points, cells, sets)
+
+
+def write_mesh(path: str | Path, mesh: Mesh, displacement: np.ndarray | None = None,
+               cell_data: dict[str, np.ndarray] | None = None) -> None:
+    """Write a mesh (optionally deformed by ``displacement`` (N, 3) mm) with meshio."""
+    import meshio
+
+    pts = mesh.points if displacement is None else mesh.points + displacement
+    cd = {k: [np.asarray(v)] for k, v in (cell_data or {}).items()}
+    pdata = {} if displacement is None else {"displacement": np.asarray(displacement)}
+    meshio.write(str(path), meshio.Mesh(pts, [("hexahedron", mesh.cells)], point_data=pdata,
+                                        cell_data=cd))
