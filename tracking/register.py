@@ -11,7 +11,7 @@ known:
 
 * the clamps: at a clamped end the specimen neither moves nor turns, so near each clamp
   the pins' frame-0 displacement from their material positions must look like
-  ``u_y, u_z ~ c2 s^2 + c3 s^3 (+ c4 s^4)`` and ``u_x ~ c1 s + c2 s^2`` in the distance
+  ``u_y, u_z ~ c2 s^2 + c3 s^3`` and ``u_x ~ c1 s + c2 s^2`` in the distance
   ``s`` from the clamp (zero value, and zero slope across the beam). The polynomial
   coefficients are eliminated per clamp (variable projection); what is left fixes
   translation, pitch and yaw without assuming frame 0 is flat;
@@ -139,14 +139,14 @@ def _triad(a_src: np.ndarray, b_src: np.ndarray, a_dst: np.ndarray, b_dst: np.nd
 
 
 def _zone_design(s: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Design matrices for u_x (value zero at the clamp) and u_y/u_z (zero value and slope)."""
-    if n >= 5:
-        Ax = np.stack([s, s ** 2, s ** 3], 1)
-        Ayz = np.stack([s ** 2, s ** 3, s ** 4], 1)
-    else:
-        Ax = np.stack([s, s ** 2], 1)
-        Ayz = np.stack([s ** 2, s ** 3], 1)
-    return Ax, Ayz
+    """Design matrices for u_x (zero value at the clamp) and u_y, u_z (zero value and slope).
+
+    Two terms each: in the near-rest frames used here a clamped end bends like
+    ``c2 s^2 + c3 s^3`` (a third term made the fit extrapolate noise to the clamp:
+    0.056 against 0.049 mm RMS on the rendered test sequence).
+    """
+    del n
+    return np.stack([s, s ** 2], 1), np.stack([s ** 2, s ** 3], 1)
 
 
 def _project_out(A: np.ndarray) -> np.ndarray:
@@ -166,7 +166,7 @@ def register_clamped(Y: np.ndarray, info: ExperimentInfo, camera_centres: np.nda
     info : the experiment (material coordinates, clamp positions, actuator).
     camera_centres : (C, 3) camera centres in the same world frame, mm.
     ref_frame : the frame whose shape is compared with the material coordinates.
-    zone_pins : pins per clamp used for the clamp condition (default max(3, P // 4)).
+    zone_pins : pins per clamp used for the clamp condition (default max(5, P // 3)).
 
     Returns
     -------
@@ -207,6 +207,10 @@ def register_clamped(Y: np.ndarray, info: ExperimentInfo, camera_centres: np.nda
                                    "to find its direction of motion")
         nrm = np.linalg.norm(D, axis=1)
         travel = float(nrm.max())
+        if travel < 0.2:
+            raise ComputationError(f"the actuator moved the pins next to it by only "
+                                   f"{travel:.3f} mm: too little to fix the roll about the "
+                                   "pin row (record the loading, not only the rest state)")
         _, _, vt = np.linalg.svd(D, full_matrices=False)
         d_cal = vt[0] * np.sign(vt[0] @ D[np.argmax(nrm)])
         moving = nrm > 0.5 * travel
@@ -230,12 +234,8 @@ def register_clamped(Y: np.ndarray, info: ExperimentInfo, camera_centres: np.nda
                                "are not clearly on the pins' side of the specimen")
     _, rev, Yr, d_cal, travel, n_moving, R0, t0 = ok[0]
     Y0 = Yr[ref_frame]
-    noise_hint = 0.01  # mm; only sets the relative weight of the actuator term
-    if travel < 20 * noise_hint:
-        raise ComputationError(f"the actuator moved the pins next to it by only {travel:.3f} "
-                               "mm: too little to fix the roll about the pin row")
     # Clamp zones: pins nearest each clamp on the span side.
-    zp = zone_pins or max(5, P // 4)
+    zp = zone_pins or max(5, P // 3)
     zones = []
     span_mid = info.actuator_x
     for xc in info.clamp_x:

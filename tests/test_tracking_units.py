@@ -1,0 +1,248 @@
+"""tracking: detection, registration, stereo matching and input checks on small data.
+
+The image-level tests draw anti-aliased discs with OpenCV (8x supersampled, blurred, with
+sensor noise) so every centre is known exactly; the rendered-scene tests are in
+test_tracking_e2e.py and test_tracking_cli.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calibration.camera import Camera, look_at, rodrigues
+from softscope.errors import ComputationError, InputError
+from tracking.detect import DetectorConfig, detect, estimate_radius
+from tracking.experiment import ExperimentInfo, load_experiment
+from tracking.register import kabsch, register_clamped, register_kabsch, registration_function
+from tracking.video import check_pair, open_frames
+
+
+def _discs(centres: np.ndarray, radius: float, size=(400, 200), bg=180.0, fg=20.0,
+           noise=2.0, seed=0) -> np.ndarray:
+    import cv2
+
+    ss = 8
+    W, H = size
+    img = np.full((H * ss, W * ss), bg, np.float32)
+    for u, v in centres:
+        # pixel centres at integers: supersampled index = (u + 0.5) * ss - 0.5
+        cu = int(round(((u + 0.5) * ss - 0.5) * 16))
+        cv_ = int(round(((v + 0.5) * ss - 0.5) * 16))
+        cv2.circle(img, (cu, cv_), int(round(radius * ss * 16)), fg, -1, cv2.LINE_8, shift=4)
+    im = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+    im = cv2.GaussianBlur(im, (0, 0), 0.7)
+    return im + np.random.default_rng(seed).normal(0, noise, im.shape).astype(np.float32)
+
+
+def _row(n=15, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.stack([20 + 25 * np.arange(n) + rng.uniform(-0.5, 0.5, n),
+                     100 + rng.uniform(-8, 8, n)], 1)
+
+
+def test_subpixel_centres_near_the_noise_limit_and_honest_covariance():
+    truth = _row()
+    img = _discs(truth, 3.0)
+    r, pol = estimate_radius(img)
+    assert pol == "dark" and abs(r - 3.0) < 0.3
+    det = detect(img, DetectorConfig(radius_px=r, polarity=pol, model_sigma_px=0.0))
+    assert len(det) == len(truth)
+    det = det.subset(np.argsort(det.uv[:, 0]))
+    err = det.uv - truth
+    rms = np.sqrt(np.mean(err ** 2))
+    # contrast 160, noise 2: the disc fit lands near 0.01 px (the CRLB is ~0.007 px)
+    assert rms < 0.025, rms
+    pred = np.sqrt(np.mean(det.cov[:, [0, 1], [0, 1]]))
+    assert 0.5 < pred / rms < 2.5, (pred, rms)
+
+
+def test_gaussian_model_is_worse_than_the_disc_model_on_discs():
+    truth = _row(seed=1)
+    img = _discs(truth, 3.0, seed=1)
+    errs = {}
+    for model in ("disc", "gaussian"):
+        d = detect(img, DetectorConfig(radius_px=3.0, polarity="dark", model=model))
+        d = d.subset(np.argsort(d.uv[:, 0]))
+        errs[model] = np.sqrt(np.mean((d.uv - truth) ** 2))
+    assert errs["disc"] < errs["gaussian"]
+
+
+# --------------------------------------------------------------------------- registration
+def _beam(lift: float, sag: float = 0.0, n: int = 19) -> tuple[np.ndarray, np.ndarray]:
+    """Material coordinates and deformed positions of pins on a clamped-clamped beam."""
+    from tracking.synthetic import beam_deformation, pin_material
+
+    X = pin_material(n)
+    return X, beam_deformation(X, lift, sag)
+
+
+def _info(X):
+    return ExperimentInfo(pins_X=X, clamp_x=(10.0, 90.0), actuator_x=50.0, width_mm=25.0)
+
+
+def _sequence(sag: float, R: np.ndarray, t: np.ndarray, noise: float, seed: int = 0):
+    lifts = np.concatenate([np.linspace(0, 20, 12), np.linspace(20, 0, 12)])
+    X, _ = _beam(0.0)
+    Z = np.stack([_beam(L, sag)[1] for L in lifts])          # specimen frame
+    Y = Z @ R.T + t                                           # cameras' frame
+    Y = Y + np.random.default_rng(seed).normal(0, noise, Y.shape)
+    cams = np.array([[-10.0, -250.0, 220.0], [110.0, -250.0, 220.0]]) @ R.T + t
+    return X, Z, Y, cams
+
+
+def test_registration_keeps_frame0_sag_and_fixes_the_roll_where_kabsch_cannot():
+    R = rodrigues(np.array([0.3, -0.2, 0.5]))
+    t = np.array([12.0, -40.0, 300.0])
+    X, Z, Y, cams = _sequence(sag=2.0, R=R, t=t, noise=0.005)
+    reg = register_clamped(Y, _info(X), cams)
+    Zr = reg.apply(Y)
+    assert not reg.reversed_ids
+    err = np.sqrt(np.mean(np.sum((Zr - Z) ** 2, -1)))
+    assert err < 0.03, err
+    # The 2 mm sag of frame 0 survives the registration.
+    assert abs(Zr[0, 9, 2] - Z[0, 9, 2]) < 0.03
+    assert "clamps" in reg.defined_by and "actuator" in reg.defined_by
+    # The naive fit flattens it (about 1 mm RMS here) ...
+    naive = register_kabsch(Y[0], X)
+    flat = naive.apply(Y)
+    assert np.sqrt(np.mean(np.sum((flat[0] - Z[0]) ** 2, -1))) > 0.5
+    # ... and cannot see the roll: rotating the collinear row about itself changes nothing.
+    Rk, tk = kabsch(Y[0], X)
+    axis = (X[-1] - X[0]) / np.linalg.norm(X[-1] - X[0])
+    Rroll = rodrigues(axis * 0.4)
+    c = X.mean(0)
+    Xroll = (X - c) @ Rroll.T + c
+    assert np.allclose(Xroll, X, atol=1e-9)  # the pins do not see a roll about their line
+
+
+def test_registration_finds_which_end_is_x0_from_the_camera_side():
+    R = rodrigues(np.array([0.0, 0.0, np.pi]))  # the cameras' frame runs the other way
+    X, Z, Y, cams = _sequence(sag=0.0, R=R, t=np.array([100.0, 0, 0]), noise=0.003)
+    # Give the tracks in reverse order, as a camera looking from the far side would.
+    reg = register_clamped(Y[:, ::-1], _info(X), cams)
+    assert reg.reversed_ids
+    Zr = reg.apply(Y)
+    assert np.sqrt(np.mean(np.sum((Zr - Z) ** 2, -1))) < 0.02
+
+
+def test_registration_exposes_six_nuisance_parameters():
+    X, Z, Y, cams = _sequence(sag=0.0, R=np.eye(3), t=np.zeros(3), noise=0.0)
+    reg = register_clamped(Y, _info(X), cams)
+    f = registration_function(Y, reg)
+    assert np.allclose(f(np.zeros(6)), reg.apply(Y))
+    d = np.array([0.0, 0.0, 0.01, 0.5, 0.0, 0.0])
+    moved = f(d)
+    # a rigid motion: distances between pins unchanged, mean shifted by about 0.5 mm in x
+    a = np.linalg.norm(np.diff(moved[0], axis=0), axis=1)
+    b = np.linalg.norm(np.diff(reg.apply(Y)[0], axis=0), axis=1)
+    assert np.allclose(a, b, atol=1e-9)
+    assert reg.params.shape == (6,)
+
+
+def test_registration_refuses_without_actuator_motion():
+    X, Z, Y, cams = _sequence(sag=0.0, R=np.eye(3), t=np.zeros(3), noise=0.001)
+    still = np.repeat(Y[:1], 5, axis=0)
+    with pytest.raises(ComputationError, match="roll"):
+        register_clamped(still, _info(X), cams)
+
+
+# --------------------------------------------------------------------------- stereo
+def test_stereo_match_uses_pin_spacing_when_epipolar_lines_coincide():
+    from tracking.stereo import match_tracks
+    from tracking.track2d import Tracks2D
+
+    cams = []
+    for x in (-60.0, 60.0):
+        R, t = look_at(np.array([50 + x, -300.0, 200.0]), np.array([50.0, 0.0, 0.0]))
+        cams.append(Camera(K=np.array([[1400, 0, 640], [0, 1400, 400], [0, 0, 1.0]]),
+                           R=R, t=t, name="l" if x < 0 else "r"))
+    X, _ = _beam(0.0)
+    Zs = np.stack([_beam(L)[1] for L in np.linspace(0, 25, 8)])
+    tracks = []
+    for cam in cams:
+        uv = cam.project(Zs)
+        F, P = uv.shape[:2]
+        tracks.append(Tracks2D(uv, np.zeros((F, P, 2, 2)), np.zeros((F, P), np.uint8),
+                               np.zeros(F), 3.0, "dark", [], cam.name))
+    spacing = np.linalg.norm(np.diff(X, axis=0), axis=1)
+    m = match_tracks((cams[0], cams[1]), tracks[0], tracks[1], spacing)
+    assert not m.right_reversed and m.residual_px < 1e-3
+    m2 = match_tracks((cams[0], cams[1]), tracks[0], tracks[1].reversed_ids(), spacing)
+    assert m2.right_reversed
+
+
+# --------------------------------------------------------------------------- inputs
+def test_experiment_reader_names_the_file_and_field(tmp_path):
+    p = tmp_path / "exp.toml"
+    p.write_text("[specimen]\nlength_mm = 100\n")
+    with pytest.raises(InputError, match="exp.toml.*pins"):
+        load_experiment(p)
+    p.write_text("this is = = not toml")
+    with pytest.raises(InputError, match="not a valid TOML"):
+        load_experiment(p)
+    with pytest.raises(InputError, match="not found"):
+        load_experiment(tmp_path / "missing.toml")
+
+
+def test_experiment_reader_understands_data_synth_layout(tmp_path):
+    from tracking.synthetic import pin_material
+
+    X = pin_material()
+    rows = ", ".join(f"[{a}, {b}, {c}]" for a, b, c in X)
+    p = tmp_path / "e.toml"
+    p.write_text(f"""
+[specimen]
+length_mm = 100.0
+width_mm = 25.0
+[pins]
+material_mm = [{rows}]
+[video]
+fps = 30.0
+[[boundary_conditions]]
+type = "clamp"
+x_min_mm = 0.0
+x_max_mm = 10.0
+motion = "fixed"
+[[boundary_conditions]]
+type = "clamp"
+x_min_mm = 90.0
+x_max_mm = 100.0
+motion = "fixed"
+[[boundary_conditions]]
+type = "pusher"
+center_x_mm = 50.0
+motion = "lift"
+""")
+    info = load_experiment(p)
+    assert info.n_pins == 19 and info.clamp_x == (10.0, 90.0)
+    assert info.actuator_x == 50.0 and info.fps == 30.0 and info.width_mm == 25.0
+
+
+def test_unreadable_video_and_mismatched_pairs(tmp_path):
+    import cv2
+
+    bad = tmp_path / "left.mp4"
+    bad.write_text("not a video")
+    with pytest.raises(InputError, match="left.mp4"):
+        open_frames(bad)
+    with pytest.raises(InputError, match="no such"):
+        open_frames(tmp_path / "nothing.avi")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(InputError, match="no images"):
+        open_frames(empty)
+    for name, n in (("a", 3), ("b", 4)):
+        d = tmp_path / name
+        d.mkdir()
+        for i in range(n):
+            cv2.imwrite(str(d / f"{i:03d}.png"), np.zeros((20, 30), np.uint8))
+    a, b = open_frames(tmp_path / "a", fps=10), open_frames(tmp_path / "b", fps=10)
+    with pytest.raises(InputError, match="3 frames.*4"):
+        check_pair(a, b)
+    assert check_pair(a, b, truncate=True) == 3
+    c = open_frames(tmp_path / "b", fps=12)
+    with pytest.raises(InputError, match="fps"):
+        check_pair(a, c, truncate=True)
+    frames = list(a.frames())
+    assert len(frames) == 3 and frames[0].shape == (20, 30) and frames[0].dtype == np.float32
