@@ -9,8 +9,9 @@ Layout of ``out/``::
     experiment.toml            what the user knows: geometry, pins' material coordinates,
                                boundary conditions, the reported load history, the board,
                                the unknowns with ranges. Never the concealed effects.
-    truth.json                 cameras, pin positions per frame (specimen frame), the
-                               parameters, the concealed effects, the real lift
+    truth.json                 cameras, pin positions per frame (specimen frame), their
+                               projections and visibility per camera, the parameters, the
+                               concealed effects, the real lift
 
 Everything is deterministic from ``seed`` (same seed, same bytes for the lossless files).
 """
@@ -102,16 +103,25 @@ class StereoRenderer:
             lift = float(self.scene.load.lift_mm(t))
         return pts, pins, nrm, lift
 
-    def render_float(self, frame: int, cam: int) -> np.ndarray:
-        """Noise-free float image (H, W) of camera ``cam`` (0 left, 1 right) in ``frame``."""
+    def render_float(self, frame: int, cam: int, visibility: bool = False
+                     ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Noise-free float image (H, W) of camera ``cam`` (0 left, 1 right) in ``frame``;
+        with ``visibility=True`` also (P,) bool: which pins' centres are seen."""
         pts, pins, nrm, lift = self.state(frame, cam)
         meshes = frame_meshes(self.scene, pts, self.triangles, self.truth.X_ref, pins, nrm,
                               lift, oriented=True, rig="moving")
-        return self.renderer.render_float(cam, meshes)
+        img, vis = self.renderer.render_float(cam, meshes, visibility=True)
+        if not visibility:
+            return img
+        return img, (vis[0] if vis else np.zeros(0, bool))
 
-    def render(self, frame: int, cam: int) -> np.ndarray:
-        """Finished 8-bit frame (H, W); noise seeded by (seed, frame, camera)."""
-        return self.renderer.finish(self.render_float(frame, cam), (self.seed, frame, cam))
+    def render(self, frame: int, cam: int, visibility: bool = False
+               ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Finished 8-bit frame (H, W); noise seeded by (seed, frame, camera); with
+        ``visibility=True`` also the pins' visibility (P,) bool."""
+        img, vis = self.render_float(frame, cam, visibility=True)
+        out = self.renderer.finish(img, (self.seed, frame, cam))
+        return (out, vis) if visibility else out
 
 
 def experiment_document(scene: Scene, files: dict[str, Any]) -> dict[str, Any]:
@@ -219,6 +229,7 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
     mp4w = [VideoWriter(out / video[f"{n}_mp4"], scene.fps, (W, H), lossless=False)
             for n in names] if mp4 else []
     F = len(truth.times)
+    visible = np.zeros((len(names), F, truth.pins.shape[1]), bool)
     frames: Iterable[int] = range(F)
     if progress is not None:
         frames = progress(frames)
@@ -228,7 +239,8 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
 
         for f in frames:
             for i, n in enumerate(names):
-                img = sr.render(f, i)
+                img, vis = sr.render(f, i, visibility=True)
+                visible[i, f] = vis
                 writers[i].write(img)
                 if mp4:
                     mp4w[i].write(img)
@@ -275,6 +287,7 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
         "pin_normals": np.asarray(truth.pin_normals, float).tolist(),
         "pins_px": {n: cams[i].project(np.asarray(truth.pins, float)).tolist()
                     for i, n in enumerate(names) if not (i == 1 and sr.time_offset)},
+        "pins_visible": {n: visible[i].tolist() for i, n in enumerate(names)},
         "params": _json_safe(truth.params),
         "effects": {k: float(v) for k, v in truth.effects.items()},
         "effects_off": [k for k in EFFECTS if k not in truth.effects],

@@ -500,14 +500,17 @@ class Renderer:
         return merge(tri), discs, [_disc_rim(d) for d in discs]
 
     def _draw(self, c: _CameraCache, items: list[TriMesh | Discs], img: np.ndarray,
-              zbuf: np.ndarray, I0: int, J0: int, pre: tuple | None = None) -> None:
+              zbuf: np.ndarray, I0: int, J0: int, pre: tuple | None = None
+              ) -> list[np.ndarray]:
         """Rasterise ``items`` into the sample buffers ``img``/``zbuf`` whose top-left
-        sample is (I0, J0)."""
+        sample is (I0, J0). Returns, per :class:`Discs`, whether each disc's centre is
+        visible (P,) bool."""
         cam = c.camera
         st = self.settings
         s = int(st.supersample)
         W, H = cam.size
         m, discs, rims = pre if pre is not None else self._split(items)
+        vis_all: list[np.ndarray] = []
         if len(m["T"]):
             Vc, uvs = self._project(c, m["V"])
             Nc = np.einsum("ij,mkj->mki", cam.R, m["N"])
@@ -519,6 +522,7 @@ class Renderer:
         for d, rim in zip(discs, rims):
             P = len(d.centers)
             if P == 0:
+                vis_all.append(np.zeros(0, bool))
                 continue
             k = len(rim) // P
             _, uvr = self._project(c, rim)
@@ -540,11 +544,35 @@ class Renderer:
             _raster_discs(c.xs, c.ys, I0, J0, img, zbuf, np.ascontiguousarray(Cc),
                           np.ascontiguousarray(Nn), float(d.radius_mm),
                           np.ascontiguousarray(vals), float(d.depth_bias_mm), boxes)
+            # visible: facing the camera, inside the image, nothing in front of the centre
+            _, uvc = self._project(c, np.asarray(d.centers, float).reshape(-1, 3))
+            vis = np.zeros(P, bool)
+            okc = np.all(np.isfinite(uvc), axis=1)
+            Ii = np.rint(np.nan_to_num(uvc[:, 1])).astype(np.int64) - I0
+            Jj = np.rint(np.nan_to_num(uvc[:, 0])).astype(np.int64) - J0
+            inside = okc & (Ii >= 0) & (Ii < img.shape[0]) & (Jj >= 0) & (Jj < img.shape[1])
+            facing = np.einsum("ij,ij->i", Nn, Cc) < 0
+            idx = np.flatnonzero(inside & facing)
+            # the disc's depth along that sample's ray (not the centre's: on a tilted disc
+            # depth varies across a sample by more than the bias)
+            dx = c.xs[Ii[idx] + I0, Jj[idx] + J0].astype(float)
+            dy = c.ys[Ii[idx] + I0, Jj[idx] + J0].astype(float)
+            nc = np.einsum("ij,ij->i", Nn[idx], Cc[idx])
+            zr = nc / (Nn[idx, 0] * dx + Nn[idx, 1] * dy + Nn[idx, 2])
+            vis[idx] = zr - d.depth_bias_mm < zbuf[Ii[idx], Jj[idx]]
+            vis_all.append(vis)
+        return vis_all
 
     # ---------------------------------------------------------------- render
-    def render_float(self, camera: int | Camera, meshes: list[TriMesh | Discs]) -> np.ndarray:
+    def render_float(self, camera: int | Camera, meshes: list[TriMesh | Discs],
+                     visibility: bool = False
+                     ) -> np.ndarray | tuple[np.ndarray, list[np.ndarray]]:
         """Noise-free, unblurred, unquantised image (H, W) float32 (1.0 = full scale before
         exposure).
+
+        With ``visibility=True`` returns ``(image, vis)``: per :class:`Discs` item a (P,) bool
+        array, True where the disc's centre is seen (facing the camera, inside the image,
+        not occluded).
 
         Parameters
         ----------
@@ -563,14 +591,21 @@ class Renderer:
         out = c.bg_pixels.copy()
         pre = self._split(meshes)
         m, discs, rims = pre
+
+        def done(vis: list[np.ndarray] | None):
+            if not visibility:
+                return out
+            return out, vis if vis is not None else [np.zeros(len(d.centers), bool)
+                                                     for d in discs]
+
         V = np.concatenate([m["V"][np.unique(m["T"])]] + rims) if len(m["T"]) or rims \
             else np.zeros((0, 3))
         if len(V) == 0:
-            return out
+            return done(None)
         _, uvs = self._project(c, V)
         ok = np.all(np.isfinite(uvs), axis=1)
         if not ok.any():
-            return out
+            return done(None)
         uu = np.clip(uvs[ok], -1, [W * s, H * s])
         margin = 4 * s
         J0 = max(int(np.floor(uu[:, 0].min())) - margin, 0) // s * s
@@ -578,14 +613,14 @@ class Renderer:
         I0 = max(int(np.floor(uu[:, 1].min())) - margin, 0) // s * s
         I1 = min((int(np.ceil(uu[:, 1].max())) + margin + s) // s * s, H * s)
         if J1 <= J0 or I1 <= I0:
-            return out
+            return done(None)
         img = c.bg_samples[I0:I1, J0:J1].copy()
         zbuf = c.bg_depth[I0:I1, J0:J1].astype(np.float64)
-        self._draw(c, meshes, img, zbuf, I0, J0, pre)
+        vis = self._draw(c, meshes, img, zbuf, I0, J0, pre)
         h, w = (I1 - I0) // s, (J1 - J0) // s
         out[I0 // s:I1 // s, J0 // s:J1 // s] = cv2.resize(img, (w, h),
                                                          interpolation=cv2.INTER_AREA)
-        return out
+        return done(vis)
 
     def finish(self, image: np.ndarray, seed: int | tuple[int, ...] | None) -> np.ndarray:
         """Exposure, optional blur, sensor noise (deterministic from ``seed``) and 8-bit

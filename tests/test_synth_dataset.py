@@ -111,6 +111,8 @@ def test_truth_json_has_cameras_pins_and_effects(dataset):
     assert right.shape == pins.shape and np.abs(right - pins).max() > 0.1
     assert np.allclose(np.array(t["pins_px"]["right"]), cams[1].project(right))
     assert t["truth_model"] == "kinematic" and t["seed"] == 3
+    vis = np.array(t["pins_visible"]["left"])
+    assert vis.shape == (F, P) and vis.all()        # nothing hides the pins in this rig
     assert len(t["times_s"]) == F and np.isclose(t["times_s"][1], 1 / scene.fps)
 
 

@@ -130,7 +130,9 @@ def test_pins_behind_an_occluder_are_hidden_and_pins_on_a_surface_show():
     cover = box_mesh((5, -10, 10), (25, 10, 12), albedo=0.8, specular=0.0)  # over pin 2
     r = Renderer([cam], RenderSettings(supersample=3, noise=False))
     base = r.render_float(0, [plate, cover])
-    shown = base - r.render_float(0, [plate, cover, pins])
+    img, vis = r.render_float(0, [plate, cover, pins], visibility=True)
+    assert vis[0].tolist() == [True, False]
+    shown = base - img
     uv = cam.project(pins.centers)
     for k, expect_visible in ((0, True), (1, False)):
         u, v = np.round(uv[k]).astype(int)
