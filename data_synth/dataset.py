@@ -9,6 +9,7 @@ Layout of ``out/``::
     experiment.toml            what the user knows: geometry, pins' material coordinates,
                                boundary conditions, the reported load history, the board,
                                the unknowns with ranges. Never the concealed effects.
+    truth_surface.npz          optional: the deformed surface per frame (``surface=True``)
     truth.json                 cameras, pin positions per frame (specimen frame), their
                                projections and visibility per camera, the parameters, the
                                concealed effects, the real lift
@@ -184,7 +185,7 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
                   truth_model: str = "fem", seed: int = 0,
                   settings: RenderSettings | None = None, mp4: bool = True,
                   png_frames: bool = False, calibration: bool = True,
-                  calib_options: dict[str, Any] | None = None,
+                  calib_options: dict[str, Any] | None = None, surface: bool = False,
                   progress: Callable[[Iterable[int]], Iterable[int]] | None = None
                   ) -> dict[str, Any]:
     """Render and write a complete dataset (see the module docstring for the layout).
@@ -195,6 +196,8 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
     truth : a precomputed :class:`Truth` (default: :func:`simulate_truth` with ``truth_model``).
     seed : seeds the noise, the background texture and the calibration poses.
     settings : :class:`RenderSettings`; mp4 / png_frames / calibration : what to write.
+    surface : also write ``truth_surface.npz`` (times, deformed surface points per frame as
+        float32, triangles, X_ref) for comparisons against the whole deformed surface.
     calib_options : extra keyword arguments of
         :func:`data_synth.calib_frames.render_calibration_sequence` (e.g. ``supersample``).
     progress : wraps the frame loop (e.g. a tqdm bar).
@@ -303,6 +306,12 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
         right = np.array([sr.state(f, 1)[1] for f in range(F)])
         doc["pins_right_camera_mm"] = right.tolist()
         doc["pins_px"]["right"] = cams[1].project(right).tolist()
+    if surface:
+        np.savez_compressed(out / "truth_surface.npz", times_s=np.asarray(truth.times, float),
+                            points_mm=np.asarray(truth.points, np.float32),
+                            triangles=np.asarray(sr.triangles, np.int32),
+                            X_ref_mm=np.asarray(truth.X_ref, float))
+        files["surface"] = "truth_surface.npz"
     (out / "truth.json").write_text(json.dumps(doc) + "\n")
     return {"out": str(out), "frames": F, "pins": int(truth.pins.shape[1]),
             "truth_model": truth.model, "effects": doc["effects"],

@@ -204,7 +204,7 @@ class Rig:
     clamp_albedo: float = 0.42
     pusher_albedo: float = 0.62
     table_albedo: float = 0.33
-    table_texture: float = 0.10        # relative amplitude of the table's texture
+    table_texture: float = 0.07        # relative amplitude of the table's texture
     table_texture_mm: float = 6.0      # feature size of the table's texture
     specimen_albedo: float = 0.78
 

@@ -131,7 +131,7 @@ def test_same_seed_same_bytes_other_seed_other_noise(tmp_path):
 def test_cli_writes_a_dataset_and_reports_user_mistakes(tmp_path, capsys):
     args = ["synth", "--scene", "experiment-beam", "--truth", "kinematic", "--no-calib",
             "--no-mp4", "--supersample", "1", "--seed", "2", "--json",
-            "--effect", "actuator_error=0.1"]
+            "--effect", "actuator_error=0.1", "--save-surface"]
     for k, v in SMALL.items():
         args += ["--set", f"{k}={v}"]
     rc = main(args + ["--out", str(tmp_path / "ds")])
@@ -141,6 +141,9 @@ def test_cli_writes_a_dataset_and_reports_user_mistakes(tmp_path, capsys):
     assert (tmp_path / "ds" / "left.avi").is_file() and not (tmp_path / "ds" / "left.mp4").exists()
     t = json.loads((tmp_path / "ds" / "truth.json").read_text())
     assert np.allclose(t["lift_mm"], 1.1 * np.array(t["lift_reported_mm"]))
+    surf = np.load(tmp_path / "ds" / "truth_surface.npz")
+    assert surf["points_mm"].shape[0] == 6 and surf["triangles"].shape[1] == 3
+    assert t["files"]["surface"] == "truth_surface.npz"
     assert main(["synth", "--out", str(tmp_path / "x"), "--effect", "bogus"]) == 2
     assert main(["synth", "--out", str(tmp_path / "x"), "--set", "fps=fast"]) == 2
     assert main(["synth", "--scene", "paper-beam", "--truth", "kinematic", "--out",

@@ -9,8 +9,8 @@ NAME = "synth"
 HELP = "render a synthetic stereo recording (videos, calibration frames, experiment file, truth)"
 EXAMPLES = """
 softscope synth --scene experiment-beam --out data/exp
-softscope synth --scene experiment-beam --effect gravity=on --effect clamp_slip=0.8 --seed 3 --out data/exp-g
-softscope synth --scene paper-beam --stiff-box --set load.amplitude_mm=20 --set fps=60 --out data/paper
+softscope synth --scene experiment-beam --effect gravity=on --effect clamp_slip=0.8 --out data/g
+softscope synth --scene paper-beam --stiff-box --set load.amplitude_mm=20 --out data/paper
 softscope synth --scene experiment-beam --truth kinematic --no-calib --out data/quick
 softscope synth --list-effects
 """
@@ -48,6 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--png", action="store_true", help="also write PNG frames")
     g.add_argument("--no-mp4", action="store_true", help="skip the MP4 videos")
     g.add_argument("--no-calib", action="store_true", help="skip the calibration frames")
+    g.add_argument("--save-surface", action="store_true",
+                   help="also write truth_surface.npz (the deformed surface per frame)")
     p.add_argument("--list-effects", action="store_true",
                    help="list the concealed effects and their magnitudes, then exit")
 
@@ -90,7 +92,7 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
              f"truth {args.truth}, effects {effects or 'none'} -> {args.out}")
     summary = write_dataset(scene, args.out, truth_model=args.truth, seed=args.seed,
                             settings=settings, mp4=not args.no_mp4, png_frames=args.png,
-                            calibration=not args.no_calib,
+                            calibration=not args.no_calib, surface=args.save_surface,
                             progress=lambda it: ctx.progress(it, total=scene.n_frames,
                                                              desc="frames", unit="frame"))
     s = summary["seconds"]
