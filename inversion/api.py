@@ -164,7 +164,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
              n_initial: int | None = None, acquisition: str = "mgf", executor: Any = None,
              n_workers: int | None = None, timeout: float | None = None,
              journal: str | None = None, seed: int = 0, polish: bool = True,
-             polish_budget: int | None = None, polish_starts: int = 3, good_fit: float = 2.0,
+             polish_budget: int | None = None, polish_starts: int = 4, good_fit: float = 2.0,
              identify: bool = True, scan: bool = True,
              rel_step: float = 1e-6, callback: Callable[[Progress], None] | None = None,
              **optimizer_options: Any) -> InversionResult:
@@ -198,7 +198,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
     polish : bool
         Run the trust-region least-squares polish after the BO phase.
     polish_budget : int or None
-        Simulations reserved for the polish (default ``min(18 (p + 1), 0.45 budget)``).
+        Simulations reserved for the polish (default ``min(25 (p + 1), 0.6 budget)``).
     polish_starts : int
         Most distinct good points the polish starts from: it restarts from the next one
         when a run ends with reduced chi2 above ``good_fit`` and budget is left.
@@ -229,7 +229,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
     active = np.flatnonzero(space.is_continuous)
     p = len(active)
     if polish_budget is None:
-        polish_budget = min(18 * (p + 1), int(0.45 * budget)) if polish and p else 0
+        polish_budget = min(25 * (p + 1), int(0.6 * budget)) if polish and p else 0
     if polish_budget < 0 or polish_budget > budget:
         raise InputError(f"polish_budget must be in [0, budget], got {polish_budget}")
     n_scan_dirs = min(p, 2)
@@ -241,8 +241,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
     opt = BayesOptimizer(space, acquisition=acquisition, batch_size=batch_size,
                          n_initial=n_initial, seed=seed, journal=journal,
                          meta={"observations": obs.fingerprint()}, **optimizer_options)
-    own = not (hasattr(executor, "run") and hasattr(executor, "close"))
     exe = make_executor(simulate, executor, n_workers=n_workers, timeout=timeout)
+    own = exe is not executor
     runner = Runner(opt, exe, obs, budget, callback)
     try:
         # 1. re-queue what was in flight when a previous run died
@@ -279,10 +279,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                     left = cap - counter()
                     if left < 2 * (p + 1):
                         break
-                    last = i == len(starts) - 1
                     results.append(run_polish(evaluate, z0, active, space.lower, space.upper,
-                                              left if last else max(int(0.6 * left), 2 * (p + 1)),
-                                              rel_step=rel_step, counter=counter))
+                                              left, rel_step=rel_step, counter=counter))
                     if min(r.loss for r in results) / dof <= good_fit:
                         break
                 if results:

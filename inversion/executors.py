@@ -118,6 +118,11 @@ def _init_worker(simulate: Simulate) -> None:
     _setup(simulate)
 
 
+def _ping(pause: float) -> int:
+    time.sleep(pause)  # long enough that the pool starts a process per ping
+    return os.getpid()
+
+
 def _run_in_worker(params: Mapping[str, Any]):
     return _call(_WORKER_MODEL, params)
 
@@ -165,6 +170,11 @@ class ProcessExecutor:
             self._pool = cf.ProcessPoolExecutor(
                 max_workers=self.n_slots, mp_context=self._ctx,
                 initializer=_init_worker, initargs=(self.simulate,))
+            # start every worker (imports, model setup) before any timeout clock runs
+            try:
+                cf.wait([self._pool.submit(_ping, 0.05) for _ in range(self.n_slots)])
+            except cf.process.BrokenProcessPool:
+                pass  # a setup() that kills its worker shows up on the first real job
         return self._pool
 
     def _kill_pool(self) -> None:
@@ -387,12 +397,12 @@ def make_executor(simulate: Simulate, executor: Any = None, *, n_workers: int | 
             return DaskExecutor(simulate, executor, timeout=timeout)
         raise InputError(f"executor must be 'processes', 'serial', a Dask scheduler address "
                          f"(tcp://host:port) or a Client, got {executor!r}")
-    if hasattr(executor, "run") and hasattr(executor, "close"):
-        return executor
-    try:
+    try:  # a Client has run() and close() too: test for it first
         from distributed import Client
         if isinstance(executor, Client):
             return DaskExecutor(simulate, executor, timeout=timeout)
     except ImportError:
         pass
+    if hasattr(executor, "run") and hasattr(executor, "close"):
+        return executor
     raise InputError(f"executor: cannot use a {type(executor).__name__}")

@@ -83,7 +83,7 @@ class BayesOptimizer:
 
     def __init__(self, space: Space, *, acquisition: str = "mgf", batch_size: int = 10,
                  n_initial: int | None = None, design: str = "sobol", seed: int = 0,
-                 temperature: float = 1.0, kappa: float = 2.0, n_estimators: int = 64,
+                 temperature: float = 1.0, kappa: float = 1.0, n_estimators: int = 64,
                  n_random: int = 1000, n_elite: int = 48, n_refine: int = 32,
                  min_samples_leaf: int = 1, max_features: float = 5 / 6,
                  batch_distance: float = 0.05,
@@ -341,7 +341,7 @@ class BayesOptimizer:
         inc_val = vals.max(axis=1)
         for scale in (0.02, 0.005, 0.001):
             P = sp.to_unit(inc)[:, None, :] + scale * rng.standard_normal((q, self.n_refine, d))
-            Zr = sp.snap(sp.from_unit(np.clip(P, 0.0, 1.0))).reshape(q * self.n_refine, d)
+            Zr = sp.snap(sp.from_unit(np.clip(P, 0.0, 1.0)).reshape(q * self.n_refine, d))
             mr, sr = model.predict(Zr)
             for i, c in enumerate(crits):
                 sl = slice(i * self.n_refine, (i + 1) * self.n_refine)
@@ -355,22 +355,26 @@ class BayesOptimizer:
         # sits within batch_distance of a point already in this batch: on a forest's
         # piecewise-constant surface all criteria would otherwise pick the same leaf
         Uc = sp.to_unit(Z)
-        chosen_u: list[np.ndarray] = []
+        if len(taken_u):
+            # max-norm distance of every candidate to its nearest evaluated/pending point
+            d_taken = np.full(len(Uc), np.inf)
+            for k in range(0, len(taken_u), 256):
+                blk = taken_u[k:k + 256]
+                d_taken = np.minimum(d_taken, np.abs(Uc[:, None, :] - blk[None]).max(-1).min(1))
+            fresh = d_taken > 1e-6
+        else:
+            fresh = np.ones(len(Uc), dtype=bool)
+        d_chosen = np.full(len(Uc), np.inf)
         for i in range(q):
-            for j in np.argsort(-vals[i], kind="stable"):
-                u = Uc[j]
-                if len(taken_u) and np.min(np.max(np.abs(taken_u - u), axis=1)) <= 1e-6:
-                    continue
-                if chosen_u and np.min(np.max(np.abs(np.array(chosen_u) - u), axis=1)) \
-                        < self.batch_distance:
-                    continue
-                chosen.append(Z[j])
-                chosen_u.append(u)
-                break
+            ok = fresh & (d_chosen >= self.batch_distance)
+            if ok.any():
+                j = int(np.flatnonzero(ok)[np.argmax(vals[i][ok])])
+                z_new, u_new = Z[j], Uc[j]
             else:
-                extra = self._fill_random(1, rng, taken)
-                chosen.extend(extra)
-                chosen_u.append(sp.to_unit(extra[0]))
+                z_new = self._fill_random(1, rng, taken)[0]
+                u_new = sp.to_unit(z_new)
+            chosen.append(z_new)
+            d_chosen = np.minimum(d_chosen, np.abs(Uc - u_new).max(-1))
         return np.array(chosen)
 
     def _fill_random(self, q: int, rng: np.random.Generator, taken: np.ndarray) -> np.ndarray:

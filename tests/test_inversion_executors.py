@@ -1,0 +1,114 @@
+"""Executors: the model is set up once per worker; every kind of failure is a recorded outcome."""
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from inversion import DaskExecutor, ProcessExecutor, SerialExecutor, optimize
+from inversion.problems import Rosenbrock
+
+
+class Model:
+    """Picklable test model: logs each setup() with its pid; fails on request."""
+
+    def __init__(self, log_dir):
+        self.log_dir = str(log_dir)
+        self.ready = False
+
+    def setup(self):
+        with open(os.path.join(self.log_dir, f"setup-{os.getpid()}-{time.time_ns()}"), "w"):
+            pass
+        self.ready = True
+
+    def __call__(self, p):
+        if not self.ready:
+            raise RuntimeError("simulate called before setup")
+        mode = p.get("mode", 0)
+        if mode == 1:
+            raise ValueError("mesh inverted")
+        if mode == 2:
+            return np.array([np.nan, 1.0])
+        if mode == 3:
+            time.sleep(30)
+        if mode == 4:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return np.array([p["x"], 2 * p["x"]])
+
+
+def setups(log_dir):
+    return [f.split("-")[1] for f in os.listdir(log_dir) if f.startswith("setup-")]
+
+
+def test_serial_executor_catches_exceptions(tmp_path):
+    exe = SerialExecutor(Model(tmp_path))
+    out = {o.key: o for o in exe.run([(0, {"x": 1.0}), (1, {"x": 1.0, "mode": 1})])}
+    np.testing.assert_allclose(out[0].value, [1.0, 2.0])
+    assert out[1].error.startswith("ValueError: mesh inverted")
+    assert len(setups(tmp_path)) == 1
+
+
+def test_process_pool_sets_up_once_per_worker_and_survives_failures(tmp_path):
+    jobs = [(k, {"x": float(k)}) for k in range(6)]
+    jobs += [(100, {"x": 0.0, "mode": 1}), (101, {"x": 0.0, "mode": 4}),
+             (102, {"x": 0.0, "mode": 3})]
+    with ProcessExecutor(Model(tmp_path), n_workers=2, timeout=2.0) as exe:
+        out = {o.key: o for o in exe.run(jobs)}
+        pids_first = {o.worker for k, o in out.items() if k < 6}
+    assert set(out) == {k for k, _ in jobs}  # every job has an outcome
+    for k in range(6):
+        assert out[k].ok, out[k].error
+        np.testing.assert_allclose(out[k].value, [k, 2 * k])
+    assert "mesh inverted" in out[100].error
+    assert "worker process died" in out[101].error
+    assert "timeout after 2 s" in out[102].error
+    assert exe.n_pool_restarts >= 2  # one for the killed worker, one for the timeout
+    # set up once per worker process, never per call: the good jobs ran on <= 2 workers
+    # before the first restart; every started worker logged exactly one setup
+    pids = setups(tmp_path)
+    assert len(pids) == len(set(pids))
+    assert len(pids) <= 2 * (1 + exe.n_pool_restarts)
+    assert len(pids_first) <= 2 + 2 * exe.n_pool_restarts
+
+
+def test_nan_output_is_a_failed_trial_with_the_block_named(tmp_path):
+    from inversion import Observations, Real, Space
+
+    class NaNModel(Model):
+        def __call__(self, p):
+            return np.array([np.nan, 1.0]) if p["x"] > 0.5 else np.array([p["x"], 2 * p["x"]])
+
+    space = Space([Real("x", 0.0, 1.0)])
+    obs = Observations.single(np.array([0.3, 0.6]), 0.01, name="pins")
+    res = optimize(NaNModel(tmp_path), space, obs, budget=12, batch_size=4, executor="serial",
+                   polish=False, identify=False)
+    failed = [t for t in res.trials if t.status == "failed"]
+    assert failed and all("nan" in t.reason and "pins" in t.reason for t in failed)
+    assert all(t.params["x"] > 0.5 for t in failed)
+
+
+def test_dask_local_cluster_runs_the_same_loop(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None, silence_logs=40) as cluster, \
+            distributed.Client(cluster) as client:
+        exe = DaskExecutor(Model(tmp_path), client, timeout=20.0)
+        jobs = [(k, {"x": float(k)}) for k in range(8)] + [(9, {"x": 0.0, "mode": 1})]
+        out = {o.key: o for o in exe.run(jobs)}
+        assert set(out) == set(range(8)) | {9}
+        for k in range(8):
+            np.testing.assert_allclose(out[k].value, [k, 2 * k])
+        assert "mesh inverted" in out[9].error
+        workers = {o.worker for o in out.values()}
+        assert all(w.startswith("tcp://") for w in workers)
+        # the model was scattered once: one setup per worker that used it, not per task
+        pids = setups(tmp_path)
+        assert 1 <= len(pids) <= 2 and len(pids) == len(set(pids))
+        # and optimize() accepts the client unchanged
+        prob = Rosenbrock()
+        res = optimize(prob, prob.space, prob.observations(), budget=20, batch_size=10,
+                       executor=client, polish=False, identify=False, seed=0)
+        assert res.n_evaluations == 20 and res.n_failed == 0
+        assert {t.worker for t in res.trials} <= set(client.scheduler_info()["workers"])

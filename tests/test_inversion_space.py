@@ -1,0 +1,117 @@
+"""Parameter spaces and observations: conversions, bounds, and the messages of user mistakes."""
+
+import numpy as np
+import pytest
+
+from inversion import Categorical, Integer, ObservationBlock, Observations, Real, Space
+from inversion.observations import PredictionError
+from softscope.errors import InputError
+
+
+def make_space():
+    return Space([Real("E", 1e2, 1e10, log=True, unit="Pa"), Real("C", 0.0, 50.0, unit="mm"),
+                  Integer("n", 1, 4), Categorical("law", ("neo-hooke", "svk"))])
+
+
+def test_log_parameter_searches_in_decades():
+    sp = make_space()
+    z = sp.to_search({"E": 1e6, "C": 10.0, "n": 3, "law": "svk"})
+    np.testing.assert_allclose(z, [6.0, 10.0, 3.0, 1.0])
+    np.testing.assert_allclose(sp.lower, [2, 0, 1, 0])
+    np.testing.assert_allclose(sp.upper, [10, 50, 4, 1])
+    back = sp.from_search(z)
+    assert back["E"] == pytest.approx(1e6, rel=1e-12) and back["n"] == 3 and back["law"] == "svk"
+    assert sp.coordinate_label(0) == "log10 E"
+
+
+def test_sobol_design_fills_the_log_range_evenly():
+    sp = make_space()
+    Z = sp.sample(256, np.random.default_rng(0))
+    assert Z.shape == (256, 4)
+    assert np.all(Z >= sp.lower) and np.all(Z <= sp.upper)
+    # a quarter of the decades below 1e4 Pa gets a quarter of the points (a linear
+    # design would put ~1e-6 of them there)
+    assert 0.2 < np.mean(Z[:, 0] < 4.0) < 0.3
+    # every integer level and category gets its share
+    assert set(np.unique(Z[:, 2])) == {1, 2, 3, 4}
+    assert min(np.mean(Z[:, 2] == k) for k in (1, 2, 3, 4)) > 0.2
+    assert 0.4 < np.mean(Z[:, 3] == 1) < 0.6
+    assert np.allclose(Z[:, 2], np.round(Z[:, 2]))
+
+
+@pytest.mark.parametrize("params, words", [
+    ({"E": 1e11, "C": 1.0, "n": 1, "law": "svk"}, ["E", "outside", "1e+10"]),
+    ({"E": 1e5, "C": 1.0, "n": 1}, ["missing", "law"]),
+    ({"E": 1e5, "C": 1.0, "n": 1, "law": "svk", "x": 2}, ["unknown", "x"]),
+    ({"E": 1e5, "C": 1.0, "n": 2.5, "law": "svk"}, ["n", "outside"]),
+    ({"E": 1e5, "C": 1.0, "n": 1, "law": "ogden"}, ["law", "ogden"]),
+    ({"E": 1e5, "C": float("nan"), "n": 1, "law": "svk"}, ["C", "finite"]),
+])
+def test_bad_params_raise_input_error_naming_the_field(params, words):
+    with pytest.raises(InputError) as e:
+        make_space().to_search(params)
+    for w in words:
+        assert w in str(e.value)
+
+
+@pytest.mark.parametrize("build, words", [
+    (lambda: Real("E", 0.0, 1e6, log=True), ["E", "log", "> 0"]),
+    (lambda: Real("C", 5.0, 5.0), ["C", "low", "<"]),
+    (lambda: Integer("n", 1.5, 3), ["n", "integer"]),
+    (lambda: Categorical("law", ("a",)), ["law", "two"]),
+    (lambda: Space([Real("a", 0, 1), Real("a", 0, 2)]), ["unique", "a"]),
+    (lambda: Space([]), ["empty"]),
+])
+def test_bad_spaces_raise_input_error(build, words):
+    with pytest.raises(InputError) as e:
+        build()
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_space_round_trips_through_dict():
+    sp = make_space()
+    sp2 = Space.from_dict(sp.to_dict())
+    assert sp2.to_dict() == sp.to_dict()
+
+
+def test_observation_blocks_combine_into_weighted_residuals():
+    pins = np.arange(24, dtype=float).reshape(2, 4, 3)
+    force = np.array([1.0, 2.0])
+    obs = Observations([ObservationBlock("pins", pins, 0.5), ObservationBlock("force", force, 0.1)])
+    assert obs.size == 26 and obs.names == ("pins", "force")
+    pred = {"pins": pins + 0.5, "force": force - 0.1}
+    r = obs.residuals(pred)
+    np.testing.assert_allclose(r[:24], -1.0)
+    np.testing.assert_allclose(r[24:], 1.0)
+    # a flat prediction in block order gives the same
+    flat = np.concatenate([pred["pins"].ravel(), pred["force"]])
+    np.testing.assert_allclose(obs.residuals(flat), r)
+    assert obs.locate(24) == ("force", (0,))
+    assert obs.split(flat)["pins"].shape == (2, 4, 3)
+
+
+def test_missing_observations_are_left_out_not_filled():
+    y = np.array([1.0, np.nan, 3.0])
+    obs = Observations.single(y, 1.0)
+    assert obs.n_observed == 2 and obs.n_missing == 1
+    r = obs.residuals(np.array([0.0, 123.0, 0.0]))  # the prediction at the NaN is ignored
+    np.testing.assert_allclose(r, [1.0, 3.0])
+
+
+def test_prediction_mismatch_is_a_prediction_error():
+    obs = Observations.single(np.zeros((2, 3)), 1.0, name="pins")
+    with pytest.raises(PredictionError, match="6"):
+        obs.residuals(np.zeros(5))
+    with pytest.raises(PredictionError, match="pins"):
+        obs.residuals(np.array([0, 0, np.nan, 0, 0, 0.0]))
+    with pytest.raises(PredictionError, match="lacks"):
+        obs.residuals({"force": np.zeros(6)})
+
+
+@pytest.mark.parametrize("sigma, words", [(0.0, ["sigma", "> 0"]), (np.ones(4), ["broadcast"])])
+def test_bad_sigma_is_an_input_error(sigma, words):
+    with pytest.raises(InputError) as e:
+        ObservationBlock("pins", np.zeros(3), sigma)
+    for w in words:
+        assert w in str(e.value)
