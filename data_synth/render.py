@@ -114,8 +114,42 @@ def _raster(xs, ys, i0, j0, img, zbuf, Vc, uvs, T, Nc, A, bias, cull, spec, ligh
         iza, izb, izc = 1.0 / za, 1.0 / zb, 1.0 / zc
         bm = bias[m]
         sm = spec[m]
+        ua, va = uvs[ia, 0], uvs[ia, 1]
+        ub, vb = uvs[ib, 0], uvs[ib, 1]
+        uc, vc = uvs[ic, 0], uvs[ic, 1]
         for I in range(I0, I1 + 1):
-            for J in range(J0, J1 + 1):
+            # Columns to test in this row: the straight-edged distorted triangle within the
+            # band |y - row| <= mg, widened by mg (the true, curved image lies within mg of
+            # it).
+            lo = I + i0 - mg
+            hi = I + i0 + mg
+            xmn = 1e300
+            xmx = -1e300
+            for e in range(3):
+                if e == 0:
+                    pu, pv, qu, qv = ua, va, ub, vb
+                elif e == 1:
+                    pu, pv, qu, qv = ub, vb, uc, vc
+                else:
+                    pu, pv, qu, qv = uc, vc, ua, va
+                if pv > qv:
+                    pu, pv, qu, qv = qu, qv, pu, pv
+                if qv < lo or pv > hi:
+                    continue
+                if qv == pv:
+                    x0, x1 = pu, qu
+                else:
+                    t0 = max(0.0, (lo - pv) / (qv - pv))
+                    t1 = min(1.0, (hi - pv) / (qv - pv))
+                    x0 = pu + t0 * (qu - pu)
+                    x1 = pu + t1 * (qu - pu)
+                xmn = min(xmn, min(x0, x1))
+                xmx = max(xmx, max(x0, x1))
+            if xmn > xmx:
+                continue
+            Js = max(int(np.floor(xmn - mg)) - j0, J0)
+            Je = min(int(np.ceil(xmx + mg)) - j0, J1)
+            for J in range(Js, Je + 1):
                 px = np.float64(xs[I + i0, J + j0])
                 py = np.float64(ys[I + i0, J + j0])
                 w0 = ((xb - px) * (yc - py) - (xc - px) * (yb - py)) * inv_area
