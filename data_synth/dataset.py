@@ -125,6 +125,34 @@ class StereoRenderer:
         return (out, vis) if visibility else out
 
 
+def render_state(scene: Scene, points: np.ndarray, triangles: np.ndarray, X_ref: np.ndarray,
+                 pins: np.ndarray, pin_normals: np.ndarray, lift_mm: float | None = None, *,
+                 seed: int = 0, settings: RenderSettings | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Render one arbitrary state (e.g. an FE solution) through the scene's two cameras.
+
+    Parameters
+    ----------
+    scene : the scene (cameras, rig, pins' look); points : (N, 3) deformed vertices, mm;
+    triangles : (M, 3); X_ref : (N, 3) reference positions, mm; pins : (P, 3) mm;
+    pin_normals : (P, 3); lift_mm : the rig's lift (default: the load amplitude).
+    seed : noise seed; settings : :class:`RenderSettings` (``noise=False`` for exact tests).
+
+    Returns
+    -------
+    left, right : (H, W) uint8 images. For many frames build a :class:`StereoRenderer`
+    once instead (the per-camera precomputation is then shared).
+    """
+    lift = scene.load.amplitude_mm if lift_mm is None else float(lift_mm)
+    truth = Truth(times=np.zeros(1), points=np.asarray(points, float)[None],
+                  triangles=np.asarray(triangles), X_ref=np.asarray(X_ref, float),
+                  pins=np.asarray(pins, float).reshape(1, -1, 3),
+                  pin_normals=np.asarray(pin_normals, float).reshape(1, -1, 3),
+                  lift_mm=np.array([lift]), model="state")
+    sr = StereoRenderer(scene, truth, seed, settings)
+    return sr.render(0, 0), sr.render(0, 1)
+
+
 def experiment_document(scene: Scene, files: dict[str, Any]) -> dict[str, Any]:
     """The user-facing experiment file's content (plain dict for TOML)."""
     g = scene.geometry

@@ -116,6 +116,19 @@ def test_truth_json_has_cameras_pins_and_effects(dataset):
     assert len(t["times_s"]) == F and np.isclose(t["times_s"][1], 1 / scene.fps)
 
 
+def test_render_state_draws_any_surface_state():
+    from data_synth.dataset import render_state
+
+    scene = _small_scene()
+    truth = kinematic_truth(scene)
+    left, right = render_state(scene, truth.points[3], truth.triangles, truth.X_ref,
+                               truth.pins[3], truth.pin_normals[3], truth.lift_mm[3], seed=3,
+                               settings=RenderSettings(noise=False))
+    sr = StereoRenderer(scene, truth, seed=3, settings=RenderSettings(noise=False))
+    assert left.shape == (400, 640) and right.shape == (400, 640)
+    assert np.array_equal(left, sr.render(3, 0)) and np.array_equal(right, sr.render(3, 1))
+
+
 def test_same_seed_same_bytes_other_seed_other_noise(tmp_path):
     scene = _small_scene()
     opts = dict(truth_model="kinematic", mp4=True, calibration=False,
