@@ -66,8 +66,14 @@ class Runner:
         self.budget = budget
         self.callback = callback
         self._cache: dict[bytes, int] = {}
-        for t in opt.trials:
-            self._cache.setdefault(np.asarray(t.z, dtype=float).tobytes(), t.trial_id)
+        self._cached_upto = -1
+
+    def _refresh(self) -> None:
+        """Index every trial asked so far by its exact search point."""
+        for t in self.opt.trials:
+            if t.trial_id > self._cached_upto:
+                self._cache.setdefault(np.asarray(t.z, dtype=float).tobytes(), t.trial_id)
+                self._cached_upto = t.trial_id
 
     @property
     def n_done(self) -> int:
@@ -103,12 +109,14 @@ class Runner:
         those it finds from an earlier (interrupted) run of the same phase, so a resumed
         phase stops where the uninterrupted one would have.
         """
+        self._refresh()
         counted: set[bytes] = set()
         before = {k for k, tid in self._cache.items() if self.opt.trial(tid).phase != phase}
         batch = [None]
 
         def evaluate(Z: Sequence[np.ndarray]) -> list:
             keys, run = [], []
+            self._refresh()
             b = self.opt.new_batch_index()
             for z in Z:
                 z = np.asarray(z, dtype=float)
@@ -256,7 +264,11 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
             if q <= 0:
                 break
             runner.run(opt.ask(q))
-        best = opt.best()
+        # only design/BO trials here: on resume, polish/scan trials from the interrupted run
+        # are already in the journal and must not change where the polish starts
+        bo_trials = [t for t in opt.trials if t.phase in ("design", "bo")]
+        ok_bo = [t for t in bo_trials if t.status == "ok"]
+        best = min(ok_bo, key=lambda t: (t.loss, t.trial_id)) if ok_bo else None
         if best is None:
             reasons = sorted({t.reason for t in opt.trials if t.status == "failed"})[:3]
             raise ComputationError(
@@ -271,7 +283,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         if polish and p and polish_budget > 0:
             evaluate, counter = runner.evaluator("polish")
             cap = min(polish_budget, budget - runner.n_done)
-            starts = _diverse_starts(opt.trials, space, polish_starts)
+            starts = _diverse_starts(bo_trials, space, polish_starts)
             dof = max(obs.n_observed - p, 1)
             results = []
             try:

@@ -1,0 +1,92 @@
+"""The journal survives kill -9: the resumed run repeats no completed simulation, re-runs the
+in-flight ones and ends with exactly the trials of an uninterrupted run."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+
+from inversion import Journal, optimize
+from inversion.problems import Rosenbrock
+
+SETTINGS = dict(budget=44, batch_size=6, n_initial=12, executor="serial", seed=7,
+                polish=True, polish_budget=14, identify=False)
+
+
+class SlowRosenbrock(Rosenbrock):
+    """Rosenbrock that takes a while and can log what it was asked to run."""
+
+    def __init__(self, pause=0.0, log=None):
+        self.pause = pause
+        self.log = log
+
+    def __call__(self, p):
+        if self.log is not None:
+            self.log.append((p["x1"], p["x2"]))
+        time.sleep(self.pause)
+        return super().__call__(p)
+
+
+CHILD = textwrap.dedent("""
+    import sys
+    sys.path.insert(0, {root!r})
+    sys.path.insert(0, {tests!r})
+    from test_inversion_journal import SETTINGS, SlowRosenbrock
+    from inversion import optimize
+    prob = SlowRosenbrock(pause=0.08)
+    optimize(prob, prob.space, prob.observations(), journal={path!r}, **SETTINGS)
+""")
+
+
+def n_done(path):
+    try:
+        with sqlite3.connect(path, timeout=1) as db:
+            return db.execute("SELECT COUNT(*) FROM trials WHERE status != 'pending'").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+def test_kill_minus_nine_then_resume(tmp_path):
+    path = str(tmp_path / "journal.sqlite")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = CHILD.format(root=root, tests=os.path.dirname(os.path.abspath(__file__)), path=path)
+    child = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        deadline = time.time() + 120
+        while n_done(path) < 20 and time.time() < deadline and child.poll() is None:
+            time.sleep(0.05)
+        assert child.poll() is None, "the child finished before it could be killed"
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    assert child.returncode == -signal.SIGKILL
+
+    with Journal(path) as j:
+        before = j.load()
+    done_before = {(t.params["x1"], t.params["x2"]) for t in before if t.status != "pending"}
+    pending_before = [t for t in before if t.status == "pending"]
+    assert 20 <= len(done_before) < SETTINGS["budget"]
+
+    log = []
+    prob = SlowRosenbrock(log=log)
+    res = optimize(prob, prob.space, prob.observations(), journal=path, **SETTINGS)
+
+    # zero repeated completed evaluations; the in-flight ones were re-run first
+    assert not (set(log) & done_before)
+    assert log[:len(pending_before)] == [(t.params["x1"], t.params["x2"]) for t in pending_before]
+    assert len(log) == res.n_evaluations - len(done_before)
+
+    # the same proposals as a run that was never interrupted
+    ref = optimize(SlowRosenbrock(), prob.space, prob.observations(), **SETTINGS)
+    assert [t.phase for t in res.trials] == [t.phase for t in ref.trials]
+    np.testing.assert_array_equal(np.array([t.z for t in res.trials]),
+                                  np.array([t.z for t in ref.trials]))
+    assert res.best_loss == ref.best_loss
