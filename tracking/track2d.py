@@ -173,13 +173,46 @@ class PinTracker:
         self.roi0 = roi
 
     # ---------------------------------------------------------------- first frame
+    def _find_scale(self, image: np.ndarray, radius: float | None, polarity: str
+                    ) -> tuple[float, str]:
+        """Pin radius and polarity: the scale at which n_pins detections look most alike.
+
+        The pins are n identical blobs; texture, rig corners and reflections are not. For
+        each candidate scale and polarity, the n detections with the tightest spread of
+        fitted radii and contrasts score; the tightest wins.
+        """
+        n = self.n_pins
+        best = (np.inf, 3.0, "dark")
+        scales = (radius,) if radius else (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0)
+        for r in scales:
+            for pol in ("dark", "bright"):
+                if polarity not in ("auto", pol):
+                    continue
+                det = detect(image, DetectorConfig(radius_px=r, polarity=pol), roi=self.roi0)
+                if len(det) < n:
+                    continue
+                order = np.argsort(det.radius)
+                rs = det.radius[order]
+                amp = np.abs(det.amplitude[order])
+                for i in range(len(rs) - n + 1):
+                    rw = rs[i:i + n]
+                    if not 0.5 * r <= np.median(rw) <= 2.0 * r:
+                        continue
+                    aw = amp[i:i + n]
+                    spread = np.log(rw[-1] / rw[0]) + np.std(np.log(aw))
+                    if spread < best[0]:
+                        best = (spread, float(np.median(rw)), pol)
+        if not np.isfinite(best[0]):
+            return estimate_radius(image, polarity, self.roi0)
+        return best[1], best[2]
+
     def start(self, image: np.ndarray, frame: int = 0) -> None:
         """Detect the pins in the first frame and give them IDs by their order along the edge
         (increasing image column, or row for a vertical edge)."""
         image = np.asarray(image, np.float32)
         r, pol = self.detector.radius_px, self.detector.polarity
         if r is None or pol == "auto":
-            r_est, pol_est = estimate_radius(image, pol, self.roi0)
+            r_est, pol_est = self._find_scale(image, r, pol)
             r = r or r_est
             pol = pol_est if pol == "auto" else pol
         self.radius, self.polarity = float(r), pol
@@ -266,21 +299,30 @@ class PinTracker:
         if len(seeds):
             # Pass 1: confident matches (mutual nearest, no rival near) -> the innovation
             # field along the edge, interpolated to every track.
-            D = np.linalg.norm(pred[:, None, :] - seeds[None, :, :], axis=2)
-            j1 = np.argmin(D, 1)
-            d1 = D[np.arange(P), j1]
-            conf = (d1 < wide) & (np.argmin(D[:, j1], 0) == np.arange(P))
-            if D.shape[1] > 1:
-                conf &= np.partition(D, 1, axis=1)[:, 1] > 2.0 * d1 + 1.0
-            if D.shape[0] > 1:
-                conf &= np.partition(D[:, j1], 1, axis=0)[1] > 2.0 * d1 + 1.0
-            idx = np.where(conf)[0]
-            if len(idx) >= 2:
-                inn = seeds[j1[idx]] - pred[idx]
-                pred = pred + np.stack([np.interp(np.arange(P), idx, inn[:, k])
-                                        for k in range(2)], 1)
-            elif len(idx) == 1:
-                pred = pred + (seeds[j1[idx[0]]] - pred[idx[0]])
+            # Repeated: each correction brings more pins within reach of their own seed
+            # (a fast, accelerating lift moves the centre pins by half their spacing).
+            base_pred = pred.copy()
+            idx = np.zeros(0, int)
+            j1 = np.zeros(P, int)
+            for _ in range(3):
+                D = np.linalg.norm(pred[:, None, :] - seeds[None, :, :], axis=2)
+                j1 = np.argmin(D, 1)
+                d1 = D[np.arange(P), j1]
+                conf = (d1 < wide) & (np.argmin(D[:, j1], 0) == np.arange(P))
+                if D.shape[1] > 1:
+                    conf &= np.partition(D, 1, axis=1)[:, 1] > 2.0 * d1 + 1.0
+                if D.shape[0] > 1:
+                    conf &= np.partition(D[:, j1], 1, axis=0)[1] > 2.0 * d1 + 1.0
+                new_idx = np.where(conf)[0]
+                if len(new_idx) == 0 or np.array_equal(new_idx, idx):
+                    break
+                idx = new_idx
+                inn = seeds[j1[idx]] - base_pred[idx]
+                if len(idx) >= 2:
+                    pred = base_pred + np.stack([np.interp(np.arange(P), idx, inn[:, k])
+                                                 for k in range(2)], 1)
+                else:
+                    pred = base_pred + inn[0]
             _, gate = self._gates(pred)
             # Pass 2: optimal assignment within tight gates around the corrected predictions.
             D = np.linalg.norm(pred[:, None, :] - seeds[None, :, :], axis=2)
@@ -302,12 +344,26 @@ class PinTracker:
                 det = fit_pins(image, seeds[cols], self.radius, self.polarity,
                                self.cfg_det.model, self.cfg_det.iterations,
                                self.cfg_det.model_sigma_px)
-                tol = (1 + self.config.radius_tolerance) * (1 + 0.25 * self.gap[rows])
+                tol = np.minimum((1 + self.config.radius_tolerance)
+                                 * (1 + 0.25 * self.gap[rows]), 2.5)
                 rr = det.radius / self.ref_radius[rows]
                 aa = np.abs(det.amplitude) / self.ref_amp[rows]
                 dd = np.linalg.norm(det.uv - pred[rows], axis=1)
                 good = det.ok & (rr > 1 / tol) & (rr < tol) & (aa > 0.4 / tol) & \
                     (aa < 2.5 * tol) & (dd <= gate[rows] + 1.0)
+                # ... and like its neighbours in this frame (pins along an edge look alike;
+                # a rig corner or a reflection does not).
+                if good.sum() >= 3:
+                    gi = np.where(good)[0]
+                    for k in range(len(rows)):
+                        near = gi[np.abs(rows[gi] - rows[k]) <= 3]
+                        near = near[near != k]
+                        if len(near) >= 2:
+                            r_med = np.median(det.radius[near])
+                            a_med = np.median(np.abs(det.amplitude[near]))
+                            if not (0.5 < det.radius[k] / r_med < 2.0
+                                    and 0.5 < abs(det.amplitude[k]) / a_med < 2.0):
+                                good[k] = False
                 n_rej = int((~good).sum())
                 flags[rows[~good]] |= REJECTED
                 # Two tracks on one pin (seeds converged together): neither is trusted.
@@ -321,6 +377,31 @@ class PinTracker:
                 for k in np.where(good)[0]:
                     fitted[int(rows[k])] = (det.uv[k], det.cov[k], float(det.radius[k]),
                                             float(abs(det.amplitude[k])))
+                # Second chance: a track whose seed was clutter (a rig edge next to the
+                # pin) tries the other free seeds within reach, nearest first.
+                used = set(int(c_) for c_ in cols)
+                r_ok = [fitted[i][2] for i in fitted]
+                a_ok = [fitted[i][3] for i in fitted]
+                if r_ok:
+                    r_med, a_med = float(np.median(r_ok)), float(np.median(a_ok))
+                    reach = np.minimum(wide, 0.6 * (gate / 0.45))
+                    for k in np.where(~good)[0]:
+                        i = int(rows[k])
+                        cand = [j for j in np.argsort(D[i]) if D[i, j] <= reach[i]
+                                and int(j) not in used][:3]
+                        if not cand:
+                            continue
+                        alt = fit_pins(image, seeds[cand], self.radius, self.polarity,
+                                       self.cfg_det.model, self.cfg_det.iterations,
+                                       self.cfg_det.model_sigma_px)
+                        for m_, j in enumerate(cand):
+                            if (alt.ok[m_] and 0.5 < alt.radius[m_] / r_med < 2.0
+                                    and 0.5 < abs(alt.amplitude[m_]) / a_med < 2.0):
+                                fitted[i] = (alt.uv[m_], alt.cov[m_], float(alt.radius[m_]),
+                                             float(abs(alt.amplitude[m_])))
+                                used.add(int(j))
+                                flags[i] &= ~np.uint8(REJECTED)
+                                break
             # Order along the edge: consecutive accepted pins must keep their order.
             ids = sorted(fitted)
             for a_, b_ in zip(ids[:-1], ids[1:]):

@@ -1,0 +1,139 @@
+"""``softscope track`` on a data_synth recording (lossless AVI, MP4, PNG folders) and on
+bad input: every user mistake is one clear line naming the file (exit 2), never a traceback.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("data_synth.dataset")
+
+from softscope.cli import main  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from data_synth.dataset import write_dataset
+    from data_synth.render import RenderSettings
+    from data_synth.scenes import scene_from_name
+
+    out = tmp_path_factory.mktemp("ds")
+    scene = scene_from_name("experiment-beam", {"fps": 8.0}, membrane=False)
+    write_dataset(scene, out, truth_model="kinematic", calibration=False, mp4=True,
+                  png_frames=True, settings=RenderSettings(supersample=3), seed=1)
+    truth = json.loads((out / "truth.json").read_text())
+    cams = truth["cameras"]
+    (out / "calib.json").write_text(json.dumps({"left": cams[0], "right": cams[1]}))
+    return out, truth
+
+
+def _track(ds: Path, out: Path, left: str, right: str, *extra: str, exp: Path | None = None
+           ) -> int:
+    return main(["track", "--experiment", str(exp or ds / "experiment.toml"),
+                 "--calib", str(ds / "calib.json"), "--left", str(ds / left),
+                 "--right", str(ds / right), "--out", str(out), "--quiet", *extra])
+
+
+def _read(out: Path) -> tuple[list[str], list[dict]]:
+    with (out / "trajectories.csv").open() as fh:
+        r = csv.DictReader(fh)
+        return list(r.fieldnames or []), list(r)
+
+
+def _rms(out: Path, truth: dict) -> float:
+    X = np.load(out / "trajectories.npz")["X"]
+    T = np.asarray(truth["pins_mm"])
+    return float(np.sqrt(np.nanmean(np.sum((X - T) ** 2, -1))))
+
+
+def test_lossless_video_end_to_end(dataset, tmp_path):
+    ds, truth = dataset
+    assert _track(ds, tmp_path, "left.avi", "right.avi") == 0
+    cols, rows = _read(tmp_path)
+    for c in ("frame", "time_s", "pin", "x_mm", "y_mm", "z_mm", "sx_mm", "sy_mm", "sz_mm",
+              "reproj_px", "quality"):
+        assert c in cols
+    T = np.asarray(truth["pins_mm"])
+    F, P = T.shape[:2]
+    assert len(rows) == F * P
+    assert float(rows[P]["time_s"]) == pytest.approx(1 / 8.0)
+    rms = _rms(tmp_path, truth)
+    assert rms < 0.08, rms          # measured ~0.05 mm (see docs/tracking.md)
+    assert all(r["quality"] == "ok" for r in rows)
+    s = json.loads((tmp_path / "tracking_summary.json").read_text())
+    assert "clamps" in s["frame_defined_by"] and s["gross_errors"] == 0
+    z = np.load(tmp_path / "trajectories.npz")
+    assert z["cov"].shape == (F, P, 3, 3) and z["registration_params"].shape == (6,)
+
+
+def test_mp4_and_image_folders(dataset, tmp_path):
+    ds, truth = dataset
+    assert _track(ds, tmp_path / "mp4", "left.mp4", "right.mp4") == 0
+    rms_mp4 = _rms(tmp_path / "mp4", truth)
+    assert rms_mp4 < 0.15, rms_mp4
+    assert _track(ds, tmp_path / "png", "frames/left", "frames/right") == 0
+    assert _rms(tmp_path / "png", truth) < 0.08
+
+
+def test_bad_inputs_give_one_clear_line(dataset, tmp_path, capsys):
+    ds, truth = dataset
+    (tmp_path / "broken.mp4").write_text("no video here")
+    rc = main(["track", "--experiment", str(ds / "experiment.toml"), "--calib",
+               str(ds / "calib.json"), "--left", str(tmp_path / "broken.mp4"), "--right",
+               str(ds / "right.avi"), "--out", str(tmp_path / "o1")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "broken.mp4" in err and "Traceback" not in err
+
+    short = tmp_path / "short"
+    shutil.copytree(ds / "frames" / "right", short)
+    sorted(short.iterdir())[-1].unlink()
+    rc = main(["track", "--experiment", str(ds / "experiment.toml"), "--calib",
+               str(ds / "calib.json"), "--left", str(ds / "frames" / "left"), "--right",
+               str(short), "--out", str(tmp_path / "o2")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "frames" in err and "short" in err
+
+    # the experiment declares one pin more than the specimen has
+    exp = (ds / "experiment.toml").read_text()
+    exp = exp.replace("material_mm = [", "material_mm = [\n    [50.0, 20.0, 3.0],", 1)
+    (tmp_path / "exp20.toml").write_text(exp)
+    rc = _track(ds, tmp_path / "o3", "left.avi", "right.avi", exp=tmp_path / "exp20.toml")
+    err = capsys.readouterr().err
+    assert rc == 2 and "frame 0" in err and "declares 20" in err and "left.avi" in err
+
+
+def test_a_pin_lost_for_good_is_named_with_file_and_frame(dataset, tmp_path, capsys):
+    import cv2
+
+    ds, truth = dataset
+    proj = np.asarray(truth["pins_px"]["left"])          # (F, P, 2)
+    left = tmp_path / "left"
+    shutil.copytree(ds / "frames" / "left", left)
+    files = sorted(left.iterdir())
+    pin, start = 4, 10
+    for f in range(start, len(files)):
+        img = cv2.imread(str(files[f]), cv2.IMREAD_GRAYSCALE)
+        u, v = np.round(proj[f, pin]).astype(int)
+        ring = np.concatenate([img[v - 7, u - 7:u + 8], img[v + 7, u - 7:u + 8]])
+        img[v - 5:v + 6, u - 5:u + 6] = int(np.median(ring))   # the pin fell off
+        cv2.imwrite(str(files[f]), img)
+    rc = main(["track", "--experiment", str(ds / "experiment.toml"), "--calib",
+               str(ds / "calib.json"), "--left", str(left), "--right",
+               str(ds / "frames" / "right"), "--out", str(tmp_path / "o"), "--max-gap", "5"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "lost after frame 9" in err and str(left) in err, err
+    rc = main(["track", "--experiment", str(ds / "experiment.toml"), "--calib",
+               str(ds / "calib.json"), "--left", str(left), "--right",
+               str(ds / "frames" / "right"), "--out", str(tmp_path / "o"), "--max-gap", "5",
+               "--allow-lost", "--quiet"])
+    assert rc == 0
+    _, rows = _read(tmp_path / "o")
+    lost = [r for r in rows if r["pin"] == "pin4" and int(r["frame"]) >= start]
+    assert lost and all(r["x_mm"] == "" and "missed" in r["quality"] for r in lost)
+    assert any("lost" in r["quality"] for r in lost)
