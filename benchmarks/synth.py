@@ -43,10 +43,12 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="synth-bench-"))
     calib = {} if args.calib_supersample is None else {"supersample": args.calib_supersample}
     t0 = time.perf_counter()
+    c0 = time.process_time()
     s = write_dataset(scene, out, truth_model=args.truth, seed=0,
                       settings=RenderSettings(supersample=args.supersample),
                       calibration=args.calib_views > 0, calib_options=calib)
     total = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     size_mb = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 1e6
     if not args.keep:
         shutil.rmtree(out)
@@ -54,7 +56,8 @@ def main(argv: list[str] | None = None) -> dict:
     result = {
         "frames": s["frames"], "truth": args.truth, "supersample": args.supersample,
         "calib_views": args.calib_views,
-        "seconds_total": round(total, 2), "seconds_truth": round(sec["truth"], 2),
+        "seconds_total": round(total, 2),
+        "cpu_seconds_total": round(cpu, 2),   # what an idle machine would need (1 core) "seconds_truth": round(sec["truth"], 2),
         "seconds_render_and_encode": round(sec["render"], 2),
         "seconds_calibration": round(sec["calibration"], 2),
         "frame_pairs_per_s": round(s["frame_pairs_per_s"], 2),
@@ -63,6 +66,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     print(json.dumps(result, indent=1))
     print(f"{s['frames']} frame pairs + {args.calib_views} calibration views in {total:.1f} s "
+          f"wall, {cpu:.1f} s CPU "
           f"(render+encode {sec['render']:.1f} s = {s['frame_pairs_per_s']:.2f} pairs/s, "
           f"calibration {sec['calibration']:.1f} s, truth {sec['truth']:.1f} s); "
           f"target < 60 s")

@@ -59,6 +59,9 @@ def test_dataset_layout_and_every_file_is_readable(dataset):
         img = cv2.imread(str(calib[0]), cv2.IMREAD_GRAYSCALE)
         assert img.shape == (400, 640) and img.std() > 10
     assert json.loads((out / "calib" / "board.json").read_text())["type"] == "charuco"
+    calib_truth = json.loads((out / "calib" / "truth.json").read_text())
+    assert len(calib_truth["board_poses"]) == scene.board.n_views
+    assert np.allclose(calib_truth["cameras"][0]["K"], scene.build_cameras()[0].K)
 
 
 def test_lossless_video_holds_exactly_the_rendered_frames(dataset):
