@@ -187,3 +187,30 @@ def test_blur_spreads_a_pin_without_moving_it(beam):
 
     added = var(db) - var(d)
     assert np.allclose(added.mean(axis=0), 1.0, atol=0.15), added.mean(axis=0)
+
+
+def test_the_pusher_rises_with_the_lift_and_the_clamps_stay(beam):
+    """The rig as a real one shows it: the pusher's front face follows the lift, the fixed
+    clamp's jaw is in the same place in every frame."""
+    from data_synth.rig import rig_meshes
+
+    scene, truth, sr = beam
+    cam = sr.cameras[0]
+    peak = int(np.argmax(truth.lift_mm))
+    lift = truth.lift_mm[peak]
+    p = scene.rig.pusher
+    face_pt = np.array([p.center_x_mm, -scene.rig.jaw_overhang_mm, lift - 3.0])
+    u, v = np.rint(cam.project(face_pt)).astype(int)
+    alone = Renderer([cam], sr.renderer.settings, sr.renderer.background)
+    pusher_only = alone.render_float(0, rig_meshes(scene, lift, "moving"))
+    at_peak = sr.render_float(peak, 0)
+    at_rest = sr.render_float(0, 0)
+    assert at_peak[v, u] == pytest.approx(pusher_only[v, u], abs=1e-6)
+    assert abs(at_rest[v, u] - pusher_only[v, u]) > 0.02
+    # a point on the left clamp's upper jaw: identical at rest and at peak
+    jaw = np.array([-5.0, 5.0, scene.geometry.thickness_mm + scene.rig.jaw_height_mm])
+    uj, vj = np.rint(cam.project(jaw)).astype(int)
+    assert at_peak[vj, uj] == at_rest[vj, uj]
+    assert abs(at_peak[vj, uj] - sr.renderer.render_float(0, [])[vj, uj]) < 1e-6
+    table_only = alone.render_float(0, [])
+    assert abs(at_rest[vj, uj] - table_only[vj, uj]) > 0.02     # it is the jaw, not the table

@@ -48,6 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--png", action="store_true", help="also write PNG frames")
     g.add_argument("--no-mp4", action="store_true", help="skip the MP4 videos")
     g.add_argument("--no-calib", action="store_true", help="skip the calibration frames")
+    g.add_argument("--calib-supersample", type=int, default=None, metavar="N",
+                   help="supersampling of the calibration frames (default: the calibration "
+                        "renderer's own; 2 is about twice as fast)")
     g.add_argument("--save-surface", action="store_true",
                    help="also write truth_surface.npz (the deformed surface per frame)")
     p.add_argument("--list-effects", action="store_true",
@@ -93,6 +96,8 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
     summary = write_dataset(scene, args.out, truth_model=args.truth, seed=args.seed,
                             settings=settings, mp4=not args.no_mp4, png_frames=args.png,
                             calibration=not args.no_calib, surface=args.save_surface,
+                            calib_options=({} if args.calib_supersample is None else
+                                           {"supersample": args.calib_supersample}),
                             progress=lambda it: ctx.progress(it, total=scene.n_frames,
                                                              desc="frames", unit="frame"))
     s = summary["seconds"]
