@@ -30,7 +30,7 @@ from data_synth.geometry import orient_outward
 from data_synth.render import Background, Renderer, RenderSettings
 from data_synth.rig import frame_meshes, rig_meshes
 from data_synth.scenes import EFFECTS, Scene
-from data_synth.state import Truth
+from data_synth.state import Truth, as_truth
 from softscope.errors import ComputationError, InputError
 
 TRUTH_FORMAT = "softscope-synth-truth/1"
@@ -77,7 +77,7 @@ class StereoRenderer:
     def __init__(self, scene: Scene, truth: Truth, seed: int = 0,
                  settings: RenderSettings | None = None) -> None:
         self.scene = scene
-        self.truth = truth.check()
+        self.truth = truth = as_truth(truth)
         self.seed = int(seed)
         self.cameras = scene.build_cameras()
         self.renderer = Renderer(self.cameras, settings or RenderSettings(),
@@ -245,6 +245,7 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
     t0 = time.perf_counter()
     if truth is None:
         truth = simulate_truth(scene, truth_model)
+    truth = as_truth(truth)
     t_truth = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     sr = StereoRenderer(scene, truth, seed, settings)

@@ -94,3 +94,24 @@ class Truth:
         n = n / np.linalg.norm(n, axis=-1, keepdims=True)
         lift = None if self.lift_mm is None else float(lerp(self.lift_mm))
         return lerp(self.points), lerp(self.pins), n, lift
+
+
+def as_truth(obj: Any) -> Truth:
+    """A :class:`Truth` from any object carrying its attributes (``times``, ``points``,
+    ``triangles``, ``X_ref``, ``pins``, ``pin_normals`` and optionally ``lift_mm``,
+    ``params``, ``effects``, ``model``), checked."""
+    if isinstance(obj, Truth):
+        return obj.check()
+    missing = [k for k in ("times", "points", "triangles", "X_ref", "pins", "pin_normals")
+               if not hasattr(obj, k)]
+    if missing:
+        raise InputError(f"truth: {type(obj).__name__} lacks {', '.join(missing)}")
+    lift = getattr(obj, "lift_mm", None)
+    return Truth(times=np.asarray(obj.times, float), points=np.asarray(obj.points, float),
+                 triangles=np.asarray(obj.triangles, np.int64),
+                 X_ref=np.asarray(obj.X_ref, float), pins=np.asarray(obj.pins, float),
+                 pin_normals=np.asarray(obj.pin_normals, float),
+                 lift_mm=None if lift is None else np.asarray(lift, float),
+                 params=dict(getattr(obj, "params", {}) or {}),
+                 effects=dict(getattr(obj, "effects", {}) or {}),
+                 model=str(getattr(obj, "model", "fem"))).check()

@@ -167,3 +167,24 @@ def test_cli_writes_a_dataset_and_reports_user_mistakes(tmp_path, capsys):
     assert main(["synth"]) == 2                                  # --out missing
     err = capsys.readouterr().err
     assert "bogus" in err and "fps" in err and "gravity" in err
+
+
+def test_any_object_with_the_truth_attributes_plugs_in():
+    from types import SimpleNamespace
+
+    from data_synth.state import as_truth
+    from softscope.errors import InputError
+
+    scene = _small_scene()
+    k = kinematic_truth(scene)
+    duck = SimpleNamespace(times=k.times, points=k.points, triangles=k.triangles,
+                           X_ref=k.X_ref, pins=k.pins, pin_normals=k.pin_normals,
+                           lift_mm=k.lift_mm)
+    a = StereoRenderer(scene, duck, seed=1).render(2, 1)
+    b = StereoRenderer(scene, k, seed=1).render(2, 1)
+    assert np.array_equal(a, b)
+    with pytest.raises(InputError, match="lacks"):
+        as_truth(SimpleNamespace(times=k.times))
+    with pytest.raises(InputError, match="pins"):
+        as_truth(SimpleNamespace(times=k.times, points=k.points, triangles=k.triangles,
+                                 X_ref=k.X_ref, pins=k.pins[:2], pin_normals=k.pin_normals))
