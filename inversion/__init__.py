@@ -13,19 +13,43 @@ knows nothing of FE internals. Quick start::
 See docs/inversion.md.
 """
 
-from .acquisition import draw_temperatures, expected_improvement, log_mgf, lower_confidence_bound
-from .api import Progress, optimize
-from .executors import DaskExecutor, Outcome, ProcessExecutor, SerialExecutor, make_executor
-from .identifiability import (Combination, Equivalence, FlatDirection, IdentifiabilityReport,
-                              ParameterEstimate, analyze)
-from .journal import Journal
-from .observations import ObservationBlock, Observations, PredictionError
-from .optimizer import BayesOptimizer
-from .polish import PolishResult, finite_difference_jacobian, polish
-from .result import InversionResult
-from .space import Categorical, Integer, Real, Space
-from .surrogate import RandomForestSurrogate
-from .trials import Trial
+import importlib
+
+# Exports are imported lazily (PEP 562): a worker process that only unpickles a forward model
+# and runs inversion.executors must not pay for importing scikit-learn and scipy.optimize.
+_EXPORTS = {
+    "draw_temperatures": "acquisition", "expected_improvement": "acquisition",
+    "log_mgf": "acquisition", "lower_confidence_bound": "acquisition",
+    "Progress": "api", "optimize": "api",
+    "DaskExecutor": "executors", "Outcome": "executors", "ProcessExecutor": "executors",
+    "SerialExecutor": "executors", "make_executor": "executors",
+    "Combination": "identifiability", "Equivalence": "identifiability",
+    "FlatDirection": "identifiability", "IdentifiabilityReport": "identifiability",
+    "ParameterEstimate": "identifiability", "analyze": "identifiability",
+    "Journal": "journal",
+    "ObservationBlock": "observations", "Observations": "observations",
+    "PredictionError": "observations",
+    "BayesOptimizer": "optimizer",
+    "PolishResult": "polish", "finite_difference_jacobian": "polish",
+    "InversionResult": "result",
+    "Categorical": "space", "Integer": "space", "Real": "space", "Space": "space",
+    "RandomForestSurrogate": "surrogate",
+    "Trial": "trials",
+}
+
+
+def __getattr__(name: str):
+    mod = _EXPORTS.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'inversion' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_EXPORTS))
+
 
 __all__ = [
     "BayesOptimizer", "Categorical", "Combination", "DaskExecutor", "Equivalence",
@@ -34,5 +58,5 @@ __all__ = [
     "PredictionError", "ProcessExecutor", "Progress", "RandomForestSurrogate", "Real",
     "SerialExecutor", "Space", "Trial", "analyze", "draw_temperatures", "expected_improvement",
     "finite_difference_jacobian", "log_mgf", "lower_confidence_bound", "make_executor",
-    "optimize", "polish",
+    "optimize",
 ]

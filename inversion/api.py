@@ -318,7 +318,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                     return [None if r is None else float(r @ r) for r in evaluate(Z)]
 
                 report = analyze(space, z_best, jac, r_best, active,
-                                 scan=scan_chi2 if scan else None, trials=opt.trials,
+                                 scan=scan_chi2 if scan else None, trials=lambda: opt.trials,
                                  scan_budget=max(budget - runner.n_done, 0))
         trials = tuple(opt.trials)
         best_tid = next((t.trial_id for t in trials if np.asarray(t.z).tobytes()

@@ -276,7 +276,8 @@ def _side_extent(ts: list[float], d: list[float | None], delta: float) -> tuple[
 
 
 def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.ndarray,
-            active: Sequence[int], *, scan: Scan | None = None, trials: Sequence[Trial] = (),
+            active: Sequence[int], *, scan: Scan | None = None,
+            trials: Sequence[Trial] | Callable[[], Sequence[Trial]] = (),
             flat_fraction: float = 0.05, delta_chi2: float = 1.0,
             scan_fractions: Sequence[float] = SCAN_FRACTIONS,
             scan_budget: int | None = None) -> IdentifiabilityReport:
@@ -296,8 +297,9 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
     scan : callable or None
         Batch chi-square evaluator for the flat-direction scans (runs simulations); without
         it the extents come from the quadratic model.
-    trials : sequence of Trial
-        Evaluated trials, searched for equivalent optima.
+    trials : sequence of Trial, or a callable returning them
+        Evaluated trials, searched for equivalent optima (a callable is called after the
+        scans, so that the scanned points are included).
     flat_fraction : float
         A direction is flat when its 1-sigma step exceeds this fraction of the search box
         along it.
@@ -513,6 +515,8 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
 
     # ---- equivalent optima among the evaluated trials
     eqs: list[Equivalence] = []
+    if callable(trials):  # evaluated after the scans, so their points count too
+        trials = trials()
     ok = [t for t in trials if t.status == "ok" and t.loss is not None]
     close = [t for t in ok if t.loss <= chi2 + delta]
     if len(close) >= 2:

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.stats import qmc
 
 from softscope.errors import InputError
 
@@ -314,6 +313,8 @@ class Space:
         """
         if n <= 0:
             return np.zeros((0, self.dim))
+        from scipy.stats import qmc  # slow to import; workers never need it
+
         seed = int(rng.integers(2**63 - 1))
         if method == "sobol":
             m = max(int(math.ceil(math.log2(max(n, 2)))), 1)

@@ -6,6 +6,8 @@ an interior soft box (E_a = E_b / 5 on [22, 38] mm) and a box touching the free 
 (inner edge C - W = 25 mm, W then not identifiable).
 """
 
+import json
+
 import numpy as np
 import pytest
 
@@ -39,8 +41,9 @@ def test_with_force_recovers_moduli_and_edge_within_150_simulations():
     best = [e.best_loss for e in events]
     assert all(x >= y for x, y in zip(best, best[1:]))
     assert {e.phase for e in events} >= {"design", "bo", "polish"}
-    d = res.to_dict()
+    d = json.loads(json.dumps(res.to_dict()))  # result.json material
     assert d["status"]["E_a"] == "identified" and len(d["trials"]) == len(res.trials)
+    assert d["seed"] == 0 and "numpy" in d["versions"] and d["n_evaluations"] == res.n_evaluations
 
 
 def test_without_force_ratio_recovered_and_moduli_reported_not_identifiable():

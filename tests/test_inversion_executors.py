@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from inversion import DaskExecutor, ProcessExecutor, SerialExecutor, optimize
-from inversion.problems import Rosenbrock
+# light imports only: worker processes import this module to unpickle Model
+from inversion.executors import DaskExecutor, ProcessExecutor, SerialExecutor
 
 
 class Model:
@@ -74,7 +74,7 @@ def test_process_pool_sets_up_once_per_worker_and_survives_failures(tmp_path):
 
 
 def test_nan_output_is_a_failed_trial_with_the_block_named(tmp_path):
-    from inversion import Observations, Real, Space
+    from inversion import Observations, Real, Space, optimize
 
     class NaNModel(Model):
         def __call__(self, p):
@@ -107,6 +107,9 @@ def test_dask_local_cluster_runs_the_same_loop(tmp_path):
         pids = setups(tmp_path)
         assert 1 <= len(pids) <= 2 and len(pids) == len(set(pids))
         # and optimize() accepts the client unchanged
+        from inversion import optimize
+        from inversion.problems import Rosenbrock
+
         prob = Rosenbrock()
         res = optimize(prob, prob.space, prob.observations(), budget=20, batch_size=10,
                        executor=client, polish=False, identify=False, seed=0)
