@@ -183,8 +183,9 @@ def read_mesh(path: str | Path) -> Mesh:
         raise InputError(f"mesh file {path} does not exist")
     try:
         m = meshio.read(path)
-    except Exception as exc:  # meshio raises many types for bad files
-        raise InputError(f"cannot read mesh file {path}: {exc}") from None
+    except (Exception, SystemExit) as exc:  # meshio raises many types (even exits)
+        raise InputError(f"cannot read mesh file {path}: it is not a mesh meshio can read "
+                         f"({type(exc).__name__}: {exc})") from None
     hexes = [c.data for c in m.cells if c.type in ("hexahedron", "hexahedron8")]
     if not hexes:
         kinds = sorted({c.type for c in m.cells})

@@ -114,6 +114,17 @@ class Spring:
     history: History | None = None
 
 
+@dataclass(frozen=True)
+class NodalForce:
+    """A dead load: total force ``force`` (3,) N on a node set, shared equally by its nodes,
+    scaled by ``history(t)`` (None = constant)."""
+
+    name: str
+    nodes: np.ndarray
+    force: np.ndarray
+    history: History | None = None
+
+
 @dataclass
 class Solution:
     """Results of a solve, one entry per recorded step.
@@ -223,11 +234,13 @@ class Model:
         self.gravity_vector = np.zeros(3)
         self.bcs: list[Prescribed] = []
         self.springs: list[Spring] = []
+        self.forces: list[NodalForce] = []
         self.quadrature = quadrature
         self.linear_solver = linear_solver
         self._geo: ReferenceGeometry | None = None
         self._keep_Ke = True
         self._use_predictor = "extrapolate"
+        self._length = float(np.ptp(mesh.points, axis=0).max())
         self._patterns: dict[bytes, _Pattern] = {}
         self._body: np.ndarray | None = None
         self._mass: tuple[np.ndarray, sp.csr_matrix] | None = None
@@ -304,6 +317,25 @@ class Model:
             raise InputError("spring stiffness must be finite and >= 0 N/mm")
         self.springs.append(Spring(name or f"spring:{nm}", nodes, k,
                                    np.asarray(anchor, float).reshape(3), history))
+
+    def force(self, where, fx: float = 0.0, fy: float = 0.0, fz: float = 0.0,
+              history: History | None = None, name: str | None = None) -> None:
+        """A dead load: total force (fx, fy, fz) N on a node set, shared equally by its
+        nodes, following ``history`` (None = constant)."""
+        nm, nodes = _as_nodes(self.mesh, where)
+        f = np.array([fx, fy, fz], float)
+        if not np.all(np.isfinite(f)):
+            raise InputError("force components must be finite (N)")
+        self.forces.append(NodalForce(name or f"force:{nm}", nodes, f, history))
+
+    def _external(self, t: float) -> np.ndarray:
+        f = np.zeros(3 * self.mesh.n_nodes)
+        for ld in self.forces:
+            amp = 1.0 if ld.history is None else float(ld.history(t))
+            per = ld.force * amp / len(ld.nodes)
+            for c in range(3):
+                np.add.at(f, 3 * ld.nodes + c, per[c])
+        return f
 
     def set_gravity(self, density: float, g: Sequence[float] = (0.0, 0.0, -G_STANDARD)) -> None:
         """Self-weight: density kg/m^3, gravity vector m/s^2 (default 9.81 along -z)."""
@@ -588,6 +620,7 @@ class Model:
 
     def _check_supported(self, pat: _Pattern) -> None:
         if not pat.constrained.any() and not any(np.any(s.k > 0) for s in self.springs):
+            # (a free body under loads has rigid-body modes)
             raise InputError("the model has no supports (no clamp, prescribed motion or "
                              "spring): the static problem is singular")
 
@@ -682,9 +715,14 @@ class Model:
         g_factor, t = load
         idx, val = self._prescribed_values(t, u_rest, gravity_stage)
         fext = g_factor * fbody
-        solver = pat.solver(self.linear_solver)
+        if self.forces:
+            fext = fext + self._external(t)
         u = u0.copy()
         u[idx] = val
+        if pat.free.size == 0:  # fully prescribed: nothing to solve, only reactions
+            r, data, st, Ke, aux = self._evaluate(u, pat, state, dt, None)
+            return u, r - fext, 0, st, (r, data, Ke, aux)
+        solver = pat.solver(self.linear_solver)
         p_geo = None
         if guess is not None:
             # Polynomial extrapolation of the converged path (displacement and pressure).
@@ -716,8 +754,10 @@ class Model:
             M24, Mfull = self.mass()
             b, gm, c = dyn["beta"], dyn["gamma"], dyn["damping"]
             coef = 1.0 / (b * dt * dt) + c * gm / (b * dt)
-            Mdata = np.zeros(pat.nnz)
-            kernels.scatter_add(M24.ravel(), pat.index, Mdata)
+            if getattr(pat, "mass_data", None) is None:
+                pat.mass_data = np.zeros(pat.nnz)
+                kernels.scatter_add(M24.ravel(), pat.index, pat.mass_data)
+            Mdata = pat.mass_data
             mass_terms = (Mfull, coef, Mdata, b, gm, c)
         fnorm0 = None
         for it in range(max_iter + 1):
@@ -750,6 +790,12 @@ class Model:
             du = solver.solve(data, -rf)
             if not np.all(np.isfinite(du)):
                 raise _StepFailed("singular or ill-conditioned tangent")
+            if it > 0 and np.abs(du).max() <= 1e-11 * self._length:
+                # Newton has reached a fixed point at round-off level: the residual left is
+                # the floating-point floor of the internal forces (tiny loads on a stiff,
+                # nearly incompressible body), not a lack of equilibrium.
+                u[pat.free] += du
+                return u, r, it + 1, st, (r_int, data, Ke, aux)
             # Damp a Newton step that would invert an element (the intermediate iterate
             # must stay admissible); the converged state is what is checked in the end.
             for _ in range(8):

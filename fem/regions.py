@@ -2,11 +2,11 @@
 
 Each shape gives the fraction of every cell inside it, estimated on a sub-grid of
 ``n_sub**3`` points per cell with a linear ramp of one sub-cell width across the shape's
-boundary. The fraction is therefore a continuous, piecewise-smooth function of the shape
-parameters (an optimiser sees a smooth loss, not steps); for an axis-aligned box on an
-axis-aligned cell it equals the exact overlap volume whenever the box boundary is more than
-half a sub-cell from the cell's faces, and stays within a fraction of a sub-cell of it
-otherwise.
+boundary. The fraction is therefore a continuous, piecewise-linear function of the shape
+parameters (an optimiser sees a smooth loss, not steps); for an axis-aligned box or layer
+on an axis-aligned cell it is the exact overlap volume fraction (the mean of a one-spacing
+ramp over equally spaced points is the exact 1-D overlap), for curved shapes a close
+estimate.
 
 The cell modulus blends the matrix and the inclusion by that fraction (``blend``):
 ``"geometric"`` (default) E = E_b^(1-f) E_a^f, smooth in log E; ``"voigt"`` (arithmetic,
@@ -48,12 +48,14 @@ class Shape:
         xi, Nw = _subgrid(n_sub)
         Xe = points[cells]  # (C, 8, 3)
         Xs = np.einsum("sa,cai->csi", Nw, Xe)  # (C, S, 3)
-        # ramp width: one sub-cell, per cell, from the cell's extent
-        h = (np.ptp(Xe, axis=1).min(axis=1) / n_sub)[:, None]
+        # ramp width: one sub-cell along each axis (C, 1, 3). With that width the mean of the
+        # ramp over the sub-points is the exact overlap length in 1-D, so an axis-aligned
+        # box or layer gets exact volume fractions on an axis-aligned cell.
+        h = (np.ptp(Xe, axis=1) / n_sub)[:, None, :]
         return self._fraction(Xs, h).mean(axis=1)
 
     def _fraction(self, Xs: np.ndarray, h: np.ndarray) -> np.ndarray:
-        return _ramp(self.signed_distance(Xs), h)
+        return _ramp(self.signed_distance(Xs), h.mean(axis=-1))
 
     def to_dict(self) -> dict:
         d = {k: v for k, v in self.__dict__.items()}
@@ -79,14 +81,13 @@ class Box(Shape):
 
     def _fraction(self, Xs, h):
         # Product of per-axis soft indicators: exact overlap volumes for aligned boxes.
-        fx = _ramp(np.abs(Xs[..., 0] - self.center_x) - self.half_x, h)
-        f = fx
+        f = _ramp(np.abs(Xs[..., 0] - self.center_x) - self.half_x, h[..., 0])
         if self.center_z is not None and self.half_z is not None:
-            f = f * _ramp(np.abs(Xs[..., 2] - self.center_z) - self.half_z, h)
+            f = f * _ramp(np.abs(Xs[..., 2] - self.center_z) - self.half_z, h[..., 2])
         y0, y1 = self.y_range
         if np.isfinite(y0) or np.isfinite(y1):
             cy, hy = 0.5 * (y0 + y1), 0.5 * (y1 - y0)
-            f = f * _ramp(np.abs(Xs[..., 1] - cy) - hy, h)
+            f = f * _ramp(np.abs(Xs[..., 1] - cy) - hy, h[..., 1])
         return f
 
     def signed_distance(self, X):
@@ -115,11 +116,11 @@ class Layer(Shape):
 
     def _fraction(self, Xs, h):
         cx, hx = 0.5 * (self.x0 + self.x1), 0.5 * (self.x1 - self.x0)
-        f = _ramp(np.abs(Xs[..., 0] - cx) - hx, h)
-        f = f * _ramp(np.abs(Xs[..., 2] - self.z_center) - 0.5 * self.thickness, h)
+        f = _ramp(np.abs(Xs[..., 0] - cx) - hx, h[..., 0])
+        f = f * _ramp(np.abs(Xs[..., 2] - self.z_center) - 0.5 * self.thickness, h[..., 2])
         y0, y1 = self.y_range
         if np.isfinite(y0) or np.isfinite(y1):
-            f = f * _ramp(np.abs(Xs[..., 1] - 0.5 * (y0 + y1)) - 0.5 * (y1 - y0), h)
+            f = f * _ramp(np.abs(Xs[..., 1] - 0.5 * (y0 + y1)) - 0.5 * (y1 - y0), h[..., 1])
         return f
 
     def signed_distance(self, X):
