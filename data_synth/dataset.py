@@ -317,7 +317,7 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
         "pins_material_mm": scene.pins.array().tolist(),
         "pins_mm": np.asarray(truth.pins, float).tolist(),
         "pin_normals": np.asarray(truth.pin_normals, float).tolist(),
-        "pins_px": {n: cams[i].project(np.asarray(truth.pins, float)).tolist()
+        "pins_px": {n: _nan_to_none(cams[i].project(np.asarray(truth.pins, float)))
                     for i, n in enumerate(names) if not (i == 1 and sr.time_offset)},
         "pins_visible": {n: visible[i].tolist() for i, n in enumerate(names)},
         "params": _json_safe(truth.params),
@@ -334,20 +334,26 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
     if sr.time_offset:
         right = np.array([sr.state(f, 1)[1] for f in range(F)])
         doc["pins_right_camera_mm"] = right.tolist()
-        doc["pins_px"]["right"] = cams[1].project(right).tolist()
+        doc["pins_px"]["right"] = _nan_to_none(cams[1].project(right))
     if surface:
         np.savez_compressed(out / "truth_surface.npz", times_s=np.asarray(truth.times, float),
                             points_mm=np.asarray(truth.points, np.float32),
                             triangles=np.asarray(sr.triangles, np.int32),
                             X_ref_mm=np.asarray(truth.X_ref, float))
         files["surface"] = "truth_surface.npz"
-    (out / "truth.json").write_text(json.dumps(doc) + "\n")
+    (out / "truth.json").write_text(json.dumps(doc, allow_nan=False) + "\n")
     return {"out": str(out), "frames": F, "pins": int(truth.pins.shape[1]),
             "truth_model": truth.model, "effects": doc["effects"],
             "files": sorted(str(p.relative_to(out)) for p in out.iterdir()),
             "seconds": {"truth": t_truth, "render": t_render, "calibration": t_calib,
                         "total": time.perf_counter() - t0},
             "frame_pairs_per_s": F / max(t_render, 1e-9)}
+
+
+def _nan_to_none(a: np.ndarray) -> Any:
+    """A list for JSON with NaN (a point behind a camera) as null."""
+    a = np.asarray(a, float)
+    return np.where(np.isfinite(a), a, None).tolist()
 
 
 def _toml_safe(x: Any) -> Any:

@@ -1,0 +1,95 @@
+"""``softscope calibrate``: stereo calibration from two cameras' board images or videos."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+NAME = "calibrate"
+HELP = "calibrate a stereo pair from ChArUco or chessboard images (folders, globs or videos)"
+EXAMPLES = """
+softscope calibrate --left calib/left --right calib/right --board calib/board.json --out calib.json
+softscope calibrate --left 'data/left[0-9]*.jpg' --right 'data/right[0-9]*.jpg' --board chess9x6.json --out calib.json --export-yaml stereo.yml
+softscope calibrate --left left.mp4 --right right.mp4 --every 10 --board board.json --out calib.json --rational --json
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--left", required=True, metavar="DIR_OR_VIDEO",
+                   help="left camera: image folder, glob pattern (quote it) or video")
+    p.add_argument("--right", required=True, metavar="DIR_OR_VIDEO",
+                   help="right camera, same instants as --left (paired by name or order)")
+    p.add_argument("--board", required=True, metavar="BOARD.json", help="the board file")
+    p.add_argument("--out", required=True, metavar="CALIB.json",
+                   help="write the cameras and the report here (softscope JSON)")
+    p.add_argument("--rational", action="store_true",
+                   help="rational distortion model (k1..k6, p1, p2) for wide-angle lenses")
+    p.add_argument("--every", type=int, default=1, metavar="K",
+                   help="use one frame every K (videos and folders; default 1)")
+    p.add_argument("--min-corners", type=int, default=8, metavar="N",
+                   help="views with fewer detected corners are rejected (default 8)")
+    p.add_argument("--refine", choices=("saddle", "subpix", "none"), default="saddle",
+                   help="corner sub-pixel method (default saddle: the most accurate)")
+    p.add_argument("--export-yaml", metavar="F", help="also write OpenCV YAML (M1 D1 M2 D2 R T ...)")
+    p.add_argument("--export-toml", metavar="F", help="also write aniposelib TOML")
+
+
+def run(args: argparse.Namespace, ctx: Any) -> int:
+    from calibration.boards import BoardSpec, detect_board
+    from calibration.calibrate import calibrate_stereo
+    from calibration.sources import load_item, pair_sources
+    from softscope.errors import InputError
+
+    if args.every < 1:
+        raise InputError(f"--every must be >= 1, got {args.every}")
+    board = BoardSpec.read(args.board)
+    pairs = pair_sources(args.left, args.right, every=args.every)
+    ctx.info(f"{len(pairs)} image pairs; detecting the {board.type} board "
+             f"({board.squares_x} x {board.squares_y} squares)")
+    left, right, names = [], [], []
+    for name, li, ri in ctx.progress(pairs, desc="detect", unit="pair"):
+        for item, out in ((li, left), (ri, right)):
+            out.append(detect_board(load_item(item), board, refine=args.refine))
+        names.append(name)
+        ctx.detail(f"  {name}: left {len(left[-1]) if left[-1] else 0} corners, "
+                   f"right {len(right[-1]) if right[-1] else 0} corners")
+    if not any(d is not None for d in left):
+        raise InputError(f"{args.left}: the board ({args.board}) was not found in any image")
+    if not any(d is not None for d in right):
+        raise InputError(f"{args.right}: the board ({args.board}) was not found in any image")
+    calib = calibrate_stereo(left, right, board, rational=args.rational,
+                             min_corners=args.min_corners, view_names=names)
+    group = calib.group()
+    report = calib.report()
+    report.update(board=board.to_dict(), left_source=str(args.left),
+                  right_source=str(args.right), pairs=len(pairs))
+    out = Path(args.out)
+    group.save(out, extra={"report": report})
+    files = {"calibration": str(out)}
+    if args.export_yaml:
+        files["opencv_yaml"] = str(group.to_opencv_yaml(args.export_yaml))
+    if args.export_toml:
+        files["aniposelib_toml"] = str(group.to_aniposelib_toml(args.export_toml))
+    report["files"] = files
+    ctx.emit(report, text=_summary(calib, files, len(pairs)))
+    return 0
+
+
+def _summary(calib: Any, files: dict[str, str], n_pairs: int) -> str:
+    lines = [f"stereo calibration ({calib.model} model) from {n_pairs} pairs: "
+             f"{calib.n_views} views used, {calib.n_shared_views} seen by both cameras"]
+    for cam, rms in ((calib.left, calib.rms_left), (calib.right, calib.rms_right)):
+        K = cam.K
+        lines.append(f"  {cam.name:<6} RMS {rms:.3f} px   f = ({K[0, 0]:.2f}, {K[1, 1]:.2f}) px"
+                     f"   c = ({K[0, 2]:.2f}, {K[1, 2]:.2f}) px")
+    lines.append(f"  stereo RMS {calib.stereo_rms:.3f} px   (OpenCV stereoCalibrate with fixed "
+                 f"intrinsics: {calib.opencv_stereo_rms:.3f} px)")
+    lines.append(f"  baseline {calib.baseline_mm:.3f} mm")
+    if calib.rejected:
+        lines.append(f"  rejected {len(calib.rejected)} view(s):")
+        lines += [f"    {r}" for r in calib.rejected]
+    else:
+        lines.append("  rejected: none")
+    lines += [f"  wrote {v}" for v in files.values()]
+    return "\n".join(lines)
