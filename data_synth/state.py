@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from softscope.errors import InputError
+from softscope.errors import ComputationError, InputError
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,13 @@ class Truth:
             problems.append(f"lift_mm {np.asarray(self.lift_mm).shape} != (F={F},)")
         if problems:
             raise InputError("truth: " + "; ".join(problems))
+        bad = [k for k in ("points", "pins", "pin_normals")
+               if not np.all(np.isfinite(np.asarray(getattr(self, k))))]
+        if bad:
+            frames = np.flatnonzero(~np.all(np.isfinite(np.asarray(self.pins)), axis=(1, 2)))
+            raise ComputationError(f"truth: non-finite {', '.join(bad)}"
+                                   + (f" (pins in frames {frames[:10].tolist()})"
+                                      if len(frames) else ""))
         return self
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float | None]:
