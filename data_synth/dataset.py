@@ -153,8 +153,14 @@ def render_state(scene: Scene, points: np.ndarray, triangles: np.ndarray, X_ref:
     return sr.render(0, 0), sr.render(0, 1)
 
 
-def experiment_document(scene: Scene, files: dict[str, Any]) -> dict[str, Any]:
-    """The user-facing experiment file's content (plain dict for TOML)."""
+def experiment_document(scene: Scene, files: dict[str, Any],
+                        times: np.ndarray | None = None) -> dict[str, Any]:
+    """The user-facing experiment file's content (plain dict for TOML).
+
+    ``times`` (F,) s are the video frames' times (default: ``scene.times``); the reported
+    load history is given at those times.
+    """
+    times = scene.times if times is None else np.asarray(times, float)
     g = scene.geometry
     m = scene.materials
     doc: dict[str, Any] = {
@@ -175,10 +181,10 @@ def experiment_document(scene: Scene, files: dict[str, Any]) -> dict[str, Any]:
             "ramp_up_s": scene.load.ramp_up_s, "hold_s": scene.load.hold_s,
             "ramp_down_s": scene.load.ramp_down_s, "rest_after_s": scene.load.rest_after_s,
             "shape": scene.load.shape,
-            "times_s": [float(t) for t in scene.times],
-            "lift_mm": [float(v) for v in scene.load.lift_mm(scene.times)],
+            "times_s": [float(t) for t in times],
+            "lift_mm": [float(v) for v in scene.load.lift_mm(times)],
         },
-        "video": {"fps": scene.fps, "n_frames": scene.n_frames, **files["video"]},
+        "video": {"fps": scene.fps, "n_frames": len(times), **files["video"]},
         "calibration": {**files["calibration"],
                         "board": scene.board.spec().to_dict()},
         "unknowns": [{"name": k, "unit": "Pa" if k.startswith("E") else "",
@@ -301,7 +307,7 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
     files = {"video": video, "calibration": calib_files}
     (out / "experiment.toml").write_text(
         "# softscope experiment file (what the experimenter knows). Units in key names.\n"
-        + tomli_w.dumps(_toml_safe(experiment_document(scene, files))))
+        + tomli_w.dumps(_toml_safe(experiment_document(scene, files, truth.times))))
 
     reported = scene.load.lift_mm(truth.times)
     doc: dict[str, Any] = {
