@@ -49,8 +49,8 @@ def overhead(n_points: int = 500, repeats: int = 3) -> None:
             opt.ask()
             times.append(time.perf_counter() - t0)
             fits.append(opt.last_fit_seconds)
-        print(f"   {acq:4s}: {np.median(times):.3f} s per batch (forest fit {np.median(fits):.3f} s;"
-              f" median of {repeats})")
+        print(f"   {acq:4s}: {np.median(times):.3f} s per batch "
+              f"(forest fit {np.median(fits):.3f} s; median of {repeats})")
 
 
 def beam(seeds: range) -> None:

@@ -54,6 +54,7 @@ def lower_confidence_bound(mu: np.ndarray, sd: np.ndarray, kappa: float) -> np.n
     return -(np.asarray(mu, dtype=float) - kappa * np.asarray(sd, dtype=float))
 
 
-def draw_temperatures(t: float, q: int, rng: np.random.Generator, spread: float = 0.5) -> np.ndarray:
+def draw_temperatures(t: float, q: int, rng: np.random.Generator,
+                      spread: float = 0.5) -> np.ndarray:
     """``q`` lognormal draws ``exp(ln t + spread N(0,1))`` (MIP-EGO: spread 0.5)."""
     return np.exp(np.log(t) + spread * rng.standard_normal(q))

@@ -101,7 +101,8 @@ class Runner:
                                        None if best is None else best.loss,
                                        None if best is None else dict(best.params), new))
 
-    def evaluator(self, phase: str) -> tuple[Callable[[Sequence[np.ndarray]], list], Callable[[], int]]:
+    def evaluator(self, phase: str) -> tuple[Callable[[Sequence[np.ndarray]], list],
+                                             Callable[[], int]]:
         """A cached batch evaluator ``[z, ...] -> [residuals or None, ...]`` for one phase.
 
         Points already in the journal are never simulated again; the counter counts the
@@ -129,7 +130,8 @@ class Runner:
                     t = self.opt.register(z, phase, batch=b)
                     self._cache[k] = t.trial_id
                     run.append(t)
-                elif self.opt.trial(tid).status == "pending" and all(r.trial_id != tid for r in run):
+                elif (self.opt.trial(tid).status == "pending"
+                      and all(r.trial_id != tid for r in run)):
                     run.append(self.opt.trial(tid))
             if run:
                 self.run(run)
@@ -172,7 +174,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
              n_initial: int | None = None, acquisition: str = "mgf", executor: Any = None,
              n_workers: int | None = None, timeout: float | None = None,
              journal: str | None = None, seed: int = 0, polish: bool = True,
-             polish_budget: int | None = None, polish_starts: int = 4, good_fit: float = 2.0,
+             polish_budget: int | None = None, polish_starts: int = 4,
+             good_fit: float | None = None,
              identify: bool = True, scan: bool = True,
              rel_step: float = 1e-6, callback: Callable[[Progress], None] | None = None,
              **optimizer_options: Any) -> InversionResult:
@@ -208,10 +211,12 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
     polish_budget : int or None
         Simulations reserved for the polish (default ``min(25 (p + 1), 0.6 budget)``).
     polish_starts : int
-        Most distinct good points the polish starts from: it restarts from the next one
-        when a run ends with reduced chi2 above ``good_fit`` and budget is left.
-    good_fit : float
-        Reduced chi-square accepted as "at the noise floor".
+        Most distinct good points the polish starts from: when a run ends (converged or
+        stuck) with polish budget left, it restarts from the next one; the best run wins.
+    good_fit : float or None
+        Stop restarting once the reduced chi-square is at most this. None (default): use
+        every start the budget allows, since a local minimum of noise-free or very precise
+        data can look like a good fit.
     identify : bool
         Evaluate the identifiability report (a Jacobian and flat-direction scans).
     scan : bool
@@ -277,9 +282,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         r_best = best.residuals
         jac = None
         message = ""
-        # 3. polish. The BO best may sit in a local minimum's basin: when a run ends with
-        # a fit worse than the noise (reduced chi2 > good_fit) and budget is left, restart
-        # from the next distinct good point; keep the best.
+        # 3. polish. The BO best may sit in a local minimum's basin: when a run ends and
+        # budget is left, restart from the next distinct good point; keep the best.
         if polish and p and polish_budget > 0:
             evaluate, counter = runner.evaluator("polish")
             cap = min(polish_budget, budget - runner.n_done)
@@ -293,7 +297,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                         break
                     results.append(run_polish(evaluate, z0, active, space.lower, space.upper,
                                               left, rel_step=rel_step, counter=counter))
-                    if min(r.loss for r in results) / dof <= good_fit:
+                    if good_fit is not None and min(r.loss for r in results) / dof <= good_fit:
                         break
                 if results:
                     pr = min(results, key=lambda r: r.loss)

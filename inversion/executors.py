@@ -54,7 +54,8 @@ def _worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _call(simulate: Simulate, params: Mapping[str, Any]) -> tuple[Any, str | None, str, float, float]:
+def _call(simulate: Simulate,
+          params: Mapping[str, Any]) -> tuple[Any, str | None, str, float, float]:
     """Run one simulation, catching every exception into a one-line reason."""
     t0 = time.time()
     try:

@@ -97,7 +97,8 @@ class ParameterEstimate:
         if self.status == "identified" and self.sigma_z is not None:
             if self.log:
                 rel = 100 * math.log(10) * self.sigma_z
-                s = f"{self.name} = {_fmt(self.value)}{u} x/ {self.factor:.6g} (1 sigma, {rel:.3g} %)"
+                s = (f"{self.name} = {_fmt(self.value)}{u} x/ {self.factor:.6g} "
+                     f"(1 sigma, {rel:.3g} %)")
             else:
                 s = f"{self.name} = {_fmt(self.value)} +- {_fmt(self.sigma)}{u} (1 sigma)"
             s += "  identified"
@@ -106,7 +107,8 @@ class ParameterEstimate:
         elif self.status == "upper bound":
             s = f"{self.name} < {_fmt(self.bound)}{u}  upper bound"
         elif self.status == "not identifiable":
-            s = f"{self.name}: not identifiable (best-fit value {_fmt(self.value)}{u} is one of many)"
+            s = (f"{self.name}: not identifiable (best-fit value {_fmt(self.value)}{u} "
+                 "is one of many)")
         else:
             s = f"{self.name} = {_fmt(self.value)}{u}  {self.status}"
         return s + (f"; {self.note}" if self.note else "")
@@ -171,7 +173,8 @@ class Equivalence:
             u = space[n].unit
             parts.append(f"{n} from {_fmt(a)} to {_fmt(b)}{(' ' + u) if u else ''}")
         return (f"{self.n_points} evaluated points fit as well as the best (chi2 within "
-                f"{self.delta_chi2:.3g}): " + ", ".join(parts) + " - equivalent optima, not one answer")
+                f"{self.delta_chi2:.3g}): " + ", ".join(parts)
+                + " - equivalent optima, not one answer")
 
     def to_dict(self) -> dict:
         return {"n_points": self.n_points, "delta_chi2": self.delta_chi2,
@@ -449,13 +452,15 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
         elif single and open_a and not open_b:
             est = ParameterEstimate(par.name, value, "upper bound", unit, log, bound=phys[1],
                                     interval=phys, note=f"the loss is flat below "
-                                    f"{_fmt(phys[1])}{u} down to the search bound {_fmt(phys[0])}{u}")
+                                    f"{_fmt(phys[1])}{u} down to the search bound "
+                                    f"{_fmt(phys[0])}{u}")
         elif single and not open_a and not open_b:
             half = 0.5 * abs(b - a)
             est = ParameterEstimate(par.name, value, "identified", unit, log, sigma_z=half,
                                     sigma=(value * math.log(10) * half) if log else half,
                                     factor=10**half if log else None, interval=phys,
-                                    note=f"weakly: scanned interval {_fmt(phys[0])}..{_fmt(phys[1])}{u}")
+                                    note="weakly: scanned interval "
+                                         f"{_fmt(phys[0])}..{_fmt(phys[1])}{u}")
         else:
             lo_txt = "the search bound " if open_a else ""
             hi_txt = "the search bound " if open_b else ""

@@ -53,7 +53,8 @@ class ObservationBlock:
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
-            raise InputError(f"observation block name must be a non-empty string, got {self.name!r}")
+            raise InputError("observation block name must be a non-empty string, "
+                             f"got {self.name!r}")
         y = np.array(self.y, dtype=float)
         if y.size == 0:
             raise InputError(f"observation block {self.name!r}: y is empty")

@@ -15,7 +15,7 @@ proposes exactly what the uninterrupted run would have.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -327,7 +327,8 @@ class BayesOptimizer:
         elite = sp.to_unit(X[order[:min(10, len(order))]])
         scales = np.array([0.15, 0.04, 0.01])
         pert = (elite[:, None, None, :] + scales[None, :, None, None]
-                * rng.standard_normal((len(elite), len(scales), self.n_elite // len(scales) + 1, d)))
+                * rng.standard_normal((len(elite), len(scales),
+                                       self.n_elite // len(scales) + 1, d)))
         U = np.concatenate([U_rand, pert.reshape(-1, d)])
         Z = sp.snap(sp.from_unit(np.clip(U, 0.0, 1.0)))
         mu, sd = model.predict(Z)

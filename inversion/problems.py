@@ -4,7 +4,8 @@
 ``L`` mm, clamped at x = 0) bent by prescribed tip displacements, with a stiff box
 ``[C - W, C + W]`` (modulus ``E_a``) in a base material (``E_b``). Its predictions are
 pin positions ``(frames, pins, 3)`` in mm and, optionally, the reaction force
-``(frames,)`` in N (frames: the tip displacements, then the same at mid-span). Like the real experiment:
+``(frames,)`` in N (frames: the tip displacements, then the same at mid-span). Like
+the real experiment:
 
 * the pin trajectories depend on ``E_a / E_b`` only (displacement control), the force is
   proportional to ``E_b``: without the force ``E_b`` is not identifiable;
@@ -166,7 +167,7 @@ class Rosenbrock:
 
 
 class Branin:
-    """Branin-Hoo as one residual ``sqrt(f - f_min + 1e-3)``; minima f = 0.397887 at three points."""
+    """Branin-Hoo as one residual ``sqrt(f - f_min + 1e-3)``; f_min = 0.397887 (three minima)."""
 
     space = Space([Real("x1", -5.0, 10.0), Real("x2", 0.0, 15.0)])
     f_min = 0.397887357729739

@@ -122,7 +122,8 @@ class Integer:
                 raise InputError(f"parameter {self.name!r}: {field} must be an integer, got {v!r}")
             object.__setattr__(self, field, int(v))
         if not self.low < self.high:
-            raise InputError(f"parameter {self.name!r}: low ({self.low}) must be < high ({self.high})")
+            raise InputError(f"parameter {self.name!r}: low ({self.low}) must be < high "
+                             f"({self.high})")
 
     @property
     def bounds(self) -> tuple[float, float]:
@@ -162,7 +163,8 @@ class Categorical:
             raise InputError(f"parameter name must be a non-empty string, got {self.name!r}")
         choices = tuple(self.choices)
         if len(choices) < 2:
-            raise InputError(f"parameter {self.name!r}: needs at least two choices, got {choices!r}")
+            raise InputError(f"parameter {self.name!r}: needs at least two choices, "
+                             f"got {choices!r}")
         if len(set(map(repr, choices))) != len(choices):
             raise InputError(f"parameter {self.name!r}: choices must be distinct, got {choices!r}")
         object.__setattr__(self, "choices", choices)
@@ -252,7 +254,8 @@ class Space:
     def check(self, params: Mapping[str, Any], where: str = "params") -> None:
         """Raise :class:`InputError` unless ``params`` has exactly the space's names, in bounds."""
         if not isinstance(params, Mapping):
-            raise InputError(f"{where} must be a mapping name -> value, got {type(params).__name__}")
+            raise InputError(f"{where} must be a mapping name -> value, "
+                             f"got {type(params).__name__}")
         missing = [n for n in self.names if n not in params]
         extra = [n for n in params if n not in self.names]
         if missing or extra:

@@ -127,3 +127,20 @@ def test_covariance_of_a_linear_model_is_the_analytic_one():
     assert rep2.flat_directions[0].label == "a - b"
     assert [c.label for c in rep2.combinations] == ["a + b"]
     assert rep2.estimates["a"].status == "not identifiable"
+
+
+def test_with_noise_the_errors_match_the_reported_sigmas():
+    model = BeamLike(with_force=True)
+    pulls = []
+    for draw in range(3):
+        obs = model.observations(INTERIOR, noise=True, rng=np.random.default_rng(draw))
+        res = optimize(model, beam_space(), obs, budget=150, executor="serial", seed=0)
+        rep = res.identifiability
+        assert 0.85 < rep.reduced_chi2 < 1.15          # the polish reached the noise floor
+        for n, e in rep.estimates.items():
+            assert e.status == "identified"
+            dz = (np.log10(e.value / INTERIOR[n]) if e.log else e.value - INTERIOR[n])
+            pulls.append(dz / e.sigma_z)
+    pulls = np.array(pulls)
+    assert np.all(np.abs(pulls) < 4.0)                  # no error beyond 4 reported sigmas
+    assert 0.3 < np.sqrt(np.mean(pulls**2)) < 2.0       # and the sigmas are not inflated
