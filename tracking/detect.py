@@ -49,13 +49,15 @@ class Detections:
     radius: np.ndarray
     rms: np.ndarray
     ok: np.ndarray
+    shape: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.uv)
 
     def subset(self, mask: np.ndarray) -> "Detections":
         return Detections(self.uv[mask], self.cov[mask], self.amplitude[mask],
-                          self.radius[mask], self.rms[mask], self.ok[mask])
+                          self.radius[mask], self.rms[mask], self.ok[mask],
+                          None if self.shape is None else self.shape[mask])
 
     @staticmethod
     def empty() -> "Detections":
@@ -245,7 +247,7 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
         _disc_model(th, X, Y, F, J)
         res = z - F
         for it in range(iterations):
-            if it == 3 or it == 6:
+            if it == 2 or it == 4:
                 sig = 1.4826 * np.median(np.abs(res)) + 1e-3
                 for i in range(m):
                     r = res[i] / (4.0 * sig)
@@ -291,7 +293,7 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
                     lam *= 0.3
                     if lam < 1e-7:
                         lam = 1e-7
-                    if it >= 6 and abs(step[0]) < 1e-3 and abs(step[1]) < 1e-3:
+                    if it >= 4 and abs(step[0]) < 1e-3 and abs(step[1]) < 1e-3:
                         break
                 else:
                     lam *= 10.0
@@ -337,8 +339,8 @@ def _patches(image: np.ndarray, centres: np.ndarray, half: int) -> tuple[np.ndar
 
 
 def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: str = "bright",
-             model: str = "disc", iterations: int = 12, model_sigma_px: float = 0.0
-             ) -> Detections:
+             model: str = "disc", iterations: int = 12, model_sigma_px: float = 0.0,
+             init_shape: np.ndarray | None = None) -> Detections:
     """Fit the pin model around each seed (batched Levenberg-Marquardt).
 
     Parameters
@@ -346,6 +348,8 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     image : (H, W) grayscale.
     seeds : (N, 2) approximate centres (uv, px).
     radius_px : expected pin radius, px (sets the patch size and the initial shape).
+    init_shape : (N, 4) optional starting ellipse and edge (A11, A12, A22, log k) per seed,
+        e.g. each pin's fit in the previous frame (fewer iterations).
     polarity : ``"bright"`` or ``"dark"``.
     model : ``"disc"`` or ``"gaussian"``.
 
@@ -395,6 +399,11 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     theta[:, 5], theta[:, 6] = a, b
     if not gauss:
         theta[:, 7] = np.log(1.0)  # 1 / (sqrt(2) sigma_edge), sigma_edge ~ 0.7 px
+        if init_shape is not None:
+            ish = np.asarray(init_shape, float).reshape(n, 4)
+            okk = np.isfinite(ish).all(1)
+            theta[okk, 2:5] = ish[okk, :3]
+            theta[okk, 7] = ish[okk, 3]
     ig = npar - 2  # index of the background gradient
     Xs, Ys = X / half, Y / half
 
@@ -520,7 +529,9 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
         (np.abs(theta[:, 0]) < half - 1) & (np.abs(theta[:, 1]) < half - 1) & \
         (radius > 0.3) & (radius < 3.0 * radius_px + 2) & (amp > 3 * rms)
     uv = np.stack([c[:, 0] + theta[:, 0], c[:, 1] + theta[:, 1]], 1)
-    return Detections(uv, cov, sign * amp, radius, rms, ok)
+    shape = np.stack([theta[:, 2], theta[:, 3], theta[:, 4],
+                      theta[:, 7] if not gauss else np.zeros(n)], 1)
+    return Detections(uv, cov, sign * amp, radius, rms, ok, shape)
 
 
 def seed_points(image: np.ndarray, radius_px: float, polarity: str, k_sigma: float = 8.0,
@@ -564,8 +575,8 @@ def seed_points(image: np.ndarray, radius_px: float, polarity: str, k_sigma: flo
 
 def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
            roi: tuple[int, int, int, int] | None = None, noise: float | None = None,
-           near: np.ndarray | None = None, near_radius: np.ndarray | float | None = None
-           ) -> Detections:
+           near: np.ndarray | None = None, near_radius: np.ndarray | float | None = None,
+           max_seeds: int | None = None) -> Detections:
     """Detect pins in an image (or in ``roi = (x0, y0, x1, y1)``, px, end-exclusive).
 
     Parameters
@@ -578,6 +589,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
     near, near_radius : (K, 2) positions and (K,) radii, px: fit only seeds within
         ``near_radius`` of one of them (the tracker's predictions), which is what keeps
         tracking fast.
+    max_seeds : fit only the strongest seeds (None: all).
 
     Returns
     -------
@@ -599,6 +611,8 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
     if len(seeds) == 0:
         return Detections.empty()
     seeds = seeds + [x0, y0]
+    if max_seeds is not None:
+        seeds = seeds[:max_seeds]
     if near is not None and len(seeds):
         near = np.asarray(near, float).reshape(-1, 2)
         rad = np.broadcast_to(np.asarray(near_radius if near_radius is not None else np.inf,

@@ -19,6 +19,7 @@ IDs are the pins' order along the edge in the first frame (see :meth:`PinTracker
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass, field
 from typing import Iterable
 
@@ -183,12 +184,13 @@ class PinTracker:
         """
         n = self.n_pins
         best = (np.inf, 3.0, "dark")
-        scales = (radius,) if radius else (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0)
+        scales = (radius,) if radius else (1.5, 2.2, 3.2, 4.5, 6.5, 9.5)
         for r in scales:
             for pol in ("dark", "bright"):
                 if polarity not in ("auto", pol):
                     continue
-                det = detect(image, DetectorConfig(radius_px=r, polarity=pol), roi=self.roi0)
+                det = detect(image, DetectorConfig(radius_px=r, polarity=pol), roi=self.roi0,
+                             max_seeds=4 * n + 20)
                 if len(det) < n:
                     continue
                 order = np.argsort(det.radius)
@@ -246,6 +248,8 @@ class PinTracker:
         self.gap = np.zeros(self.n_pins, int)
         self.ref_radius = det.radius.copy()
         self.ref_amp = np.abs(det.amplitude).copy()
+        self.shape = (det.shape.copy() if det.shape is not None
+                      else np.full((self.n_pins, 4), np.nan))
         sub = image
         self.noise = noise_level(bandpass(sub, self.radius))
         self.frames_done = 0
@@ -343,7 +347,7 @@ class PinTracker:
             if len(rows):
                 det = fit_pins(image, seeds[cols], self.radius, self.polarity,
                                self.cfg_det.model, self.cfg_det.iterations,
-                               self.cfg_det.model_sigma_px)
+                               self.cfg_det.model_sigma_px, init_shape=self.shape[rows])
                 tol = np.minimum((1 + self.config.radius_tolerance)
                                  * (1 + 0.25 * self.gap[rows]), 2.5)
                 rr = det.radius / self.ref_radius[rows]
@@ -354,16 +358,18 @@ class PinTracker:
                 # ... and like its neighbours in this frame (pins along an edge look alike;
                 # a rig corner or a reflection does not).
                 if good.sum() >= 3:
-                    gi = np.where(good)[0]
-                    for k in range(len(rows)):
-                        near = gi[np.abs(rows[gi] - rows[k]) <= 3]
-                        near = near[near != k]
-                        if len(near) >= 2:
-                            r_med = np.median(det.radius[near])
-                            a_med = np.median(np.abs(det.amplitude[near]))
-                            if not (0.5 < det.radius[k] / r_med < 2.0
-                                    and 0.5 < abs(det.amplitude[k]) / a_med < 2.0):
-                                good[k] = False
+                    M = (np.abs(rows[:, None] - rows[None, :]) <= 3) & good[None, :]
+                    np.fill_diagonal(M, False)
+                    enough = M.sum(1) >= 2
+                    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                        warnings.simplefilter("ignore", RuntimeWarning)
+                        r_med = np.nanmedian(np.where(M, det.radius[None, :], np.nan), 1)
+                        a_med = np.nanmedian(np.where(M, np.abs(det.amplitude)[None, :],
+                                                      np.nan), 1)
+                        rq = det.radius / r_med
+                        aq = np.abs(det.amplitude) / a_med
+                    alike = (rq > 0.5) & (rq < 2.0) & (aq > 0.5) & (aq < 2.0)
+                    good &= alike | ~enough
                 n_rej = int((~good).sum())
                 flags[rows[~good]] |= REJECTED
                 # Two tracks on one pin (seeds converged together): neither is trusted.
@@ -377,6 +383,8 @@ class PinTracker:
                 for k in np.where(good)[0]:
                     fitted[int(rows[k])] = (det.uv[k], det.cov[k], float(det.radius[k]),
                                             float(abs(det.amplitude[k])))
+                    if det.shape is not None:
+                        self.shape[rows[k]] = det.shape[k]
                 # Second chance: a track whose seed was clutter (a rig edge next to the
                 # pin) tries the other free seeds within reach, nearest first.
                 used = set(int(c_) for c_ in cols)
