@@ -248,12 +248,13 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
     n_scan_dirs = min(p, 2)
     scan_reserve = (2 * len(SCAN_FRACTIONS) * n_scan_dirs) if (identify and scan) else 0
     jac_reserve = (p if identify else 0)
-    n_bo = max(budget - (polish_budget if polish else 0) - scan_reserve - jac_reserve, 1)
-    n_bo = min(n_bo, budget)
+    n_bo = budget - (polish_budget if polish else 0) - scan_reserve - jac_reserve
 
     opt = BayesOptimizer(space, acquisition=acquisition, batch_size=batch_size,
                          n_initial=n_initial, seed=seed, journal=journal,
                          meta={"observations": obs.fingerprint()}, **optimizer_options)
+    # a small budget still completes the initial design; the later phases take what is left
+    n_bo = min(max(n_bo, opt.n_initial), budget)
     exe = make_executor(simulate, executor, n_workers=n_workers, timeout=timeout)
     own = exe is not executor
     runner = Runner(opt, exe, obs, budget, callback)

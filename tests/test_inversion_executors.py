@@ -115,3 +115,28 @@ def test_dask_local_cluster_runs_the_same_loop(tmp_path):
                        executor=client, polish=False, identify=False, seed=0)
         assert res.n_evaluations == 20 and res.n_failed == 0
         assert {t.worker for t in res.trials} <= set(client.scheduler_info()["workers"])
+
+
+def test_optimize_on_local_processes_runs_jacobians_in_parallel():
+    from inversion import optimize
+    from inversion.problems import Rosenbrock
+
+    prob = Rosenbrock()
+    res = optimize(prob, prob.space, prob.observations(), budget=80, batch_size=4,
+                   n_workers=2, seed=0, identify=False)   # default executor: processes
+    assert res.n_evaluations <= 80 and res.n_failed == 0
+    assert len({t.worker for t in res.trials}) == 2        # both workers were used
+    assert res.best_loss < 1e-8                            # the polish reached (1, 1)
+    assert abs(res.best_params["x1"] - 1.0) < 1e-3
+
+
+def test_a_budget_smaller_than_the_reserves_still_runs_the_design():
+    from inversion import optimize
+    from inversion.problems import Rosenbrock
+
+    prob = Rosenbrock()
+    res = optimize(prob, prob.space, prob.observations(), budget=8, batch_size=4,
+                   executor="serial", seed=0)
+    assert res.n_evaluations <= 8
+    assert res.evaluations_by_phase["design"] == 8
+    assert set(res.status.values()) <= {"not assessed", "identified"}
