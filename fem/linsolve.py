@@ -132,6 +132,21 @@ class NotPositiveDefinite(Exception):
     pass
 
 
+_POOL = None
+
+
+def _one_blas_thread():
+    """Context: a banded factorization of a few MB runs fastest on one BLAS thread (and a
+    multi-threaded BLAS fighting other processes for the cores is many times slower)."""
+    global _POOL
+    if _POOL is None:
+        import scipy.linalg  # noqa: F401  (load BLAS before the controller looks for it)
+        from threadpoolctl import ThreadpoolController
+
+        _POOL = ThreadpoolController()
+    return _POOL.limit(limits=1, user_api="blas")
+
+
 class BandedCholesky:
     """Banded Cholesky of a fixed symmetric pattern (upper triangle CSR)."""
 
@@ -170,14 +185,16 @@ class BandedCholesky:
     def solve(self, data: np.ndarray, b: np.ndarray) -> np.ndarray:
         ab = np.zeros((self.kd + 1) * self.n)
         ab[self.flat] = data
-        c, info = self._pbtrf(ab.reshape(self.kd + 1, self.n), lower=0, overwrite_ab=1)
+        with _one_blas_thread():
+            c, info = self._pbtrf(ab.reshape(self.kd + 1, self.n), lower=0, overwrite_ab=1)
         if info != 0:
             raise NotPositiveDefinite(info)
         self._c = c
         return self.resolve(b)
 
     def resolve(self, b: np.ndarray) -> np.ndarray:
-        x, info = self._pbtrs(self._c, np.asarray(b, float)[self.perm], lower=0)
+        with _one_blas_thread():
+            x, info = self._pbtrs(self._c, np.asarray(b, float)[self.perm], lower=0)
         if info != 0:
             raise ComputationError(f"banded solve failed (info {info})")
         return x[self.iperm]

@@ -133,12 +133,15 @@ def _add_box_sets(points: np.ndarray, tol: float) -> dict[str, np.ndarray]:
 
 def box_mesh(L: float, B: float, H: float, nx: int, ny: int, nz: int,
              origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
-             x_breaks: np.ndarray | None = None) -> Mesh:
+             x_breaks: np.ndarray | None = None, y_breaks: np.ndarray | None = None,
+             z_breaks: np.ndarray | None = None) -> Mesh:
     """A structured hex8 box [0, L] x [0, B] x [0, H] (mm) of nx x ny x nz cells.
 
     Node sets: faces ``x0 x1 y0 y1 z0 z1`` (e.g. ``x0`` is the face x = 0), edges
     ``edge_y0_z1`` (the top edge at y = 0) and so on, and ``all``.
-    ``x_breaks`` optionally gives the nx+1 x-coordinates of the node planes (graded meshes).
+    ``x_breaks`` / ``y_breaks`` / ``z_breaks`` optionally give the n+1 coordinates of the
+    node planes along an axis (graded meshes, planes at a clamp's edge or a membrane's
+    thickness).
     """
     for name, v in dict(L=L, B=B, H=H).items():
         if not np.isfinite(v) or v <= 0:
@@ -147,11 +150,17 @@ def box_mesh(L: float, B: float, H: float, nx: int, ny: int, nz: int,
         if int(v) != v or v < 1:
             raise InputError(f"box_mesh: {name} must be a positive integer, got {v}")
     nx, ny, nz = int(nx), int(ny), int(nz)
-    xs = np.linspace(0.0, L, nx + 1) if x_breaks is None else np.asarray(x_breaks, float)
-    if len(xs) != nx + 1 or np.any(np.diff(xs) <= 0):
-        raise InputError("box_mesh: x_breaks must be nx+1 increasing coordinates")
-    ys = np.linspace(0.0, B, ny + 1)
-    zs = np.linspace(0.0, H, nz + 1)
+    def planes(n, length, breaks, name):
+        xs = np.linspace(0.0, length, n + 1) if breaks is None else np.asarray(breaks, float)
+        if len(xs) != n + 1 or np.any(np.diff(xs) <= 0) or abs(xs[0]) > 1e-9 \
+                or abs(xs[-1] - length) > 1e-9 * max(1.0, length):
+            raise InputError(f"box_mesh: {name}_breaks must be {n + 1} increasing "
+                             f"coordinates from 0 to {length} mm")
+        return xs
+
+    xs = planes(nx, L, x_breaks, "x")
+    ys = planes(ny, B, y_breaks, "y")
+    zs = planes(nz, H, z_breaks, "z")
     # Node numbering: z fastest, then y, then x. Slices of constant x are contiguous, which
     # keeps the tangent's bandwidth small along the beam's long axis.
     X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")

@@ -1,0 +1,181 @@
+"""The FE ground truth of a scene: the specimen solved with :mod:`fem` on the scene's
+(fine) truth mesh, with the concealed effects switched on, recorded per frame.
+
+The mapping from a :class:`~data_synth.scenes.Scene` to an FE problem
+(:func:`problem_from_scene`) is the same one the inversion's forward model uses, so that
+"the model contains what the truth contains" is a statement about physics, not code: the
+truth runs on a finer mesh (no inverse crime) and with the concealed effects.
+
+Effects (magnitudes as in :data:`data_synth.scenes.EFFECTS`):
+
+- gravity: self-weight ``magnitude * 9.81 m/s^2`` along -z with the scene's density,
+  applied before the lift (frame 0 is the sagged state; the pusher meets the sagged beam);
+- clamp_slip: each clamp slides towards the centre by ``magnitude`` mm at the peak lift,
+  in proportion to the lift;
+- viscoelastic: one Prony term; the instantaneous shear modulus relaxes by the fraction
+  ``m`` to the scene's modulus (``E_b`` is the long-term modulus, g = m / (1 - m)) with
+  time constant ``materials.relaxation_time_s``;
+- compressibility: Poisson's ratio = magnitude;
+- actuator_error: the real lift is (1 + m) times the reported one;
+- membrane_offset: the membrane sits ``m`` mm above the bottom face;
+- camera_time_offset: nothing here (the dataset writer shifts the right camera in time).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from data_synth.scenes import Scene
+from data_synth.state import Truth
+from fem.forward import BeamProblem, ForwardModel, Support
+from softscope.errors import InputError
+
+
+def supports_from_scene(scene: Scene) -> tuple[tuple[Support, ...], int | None]:
+    """Supports of the rig (clamps, lifted clamp or pusher) and the index of the lifted one."""
+    L = scene.geometry.length_mm
+    sup: list[Support] = []
+    lifted = None
+    for c in scene.rig.clamps:
+        end = c.x_max_mm - c.x_min_mm <= 1e-9
+        faces = "end" if end else "all"
+        x0 = c.x_min_mm if not end else (0.0 if c.x_min_mm < L / 2 else L)
+        x1 = c.x_max_mm if not end else x0
+        if c.moves == "lift":
+            lifted = len(sup)
+            sup.append(Support("lift", x0, x1, faces, hold_xy=True))
+        else:
+            sup.append(Support("clamp", x0, x1, faces))
+    if scene.rig.pusher is not None:
+        p = scene.rig.pusher
+        lifted = len(sup)
+        sup.append(Support("lift", p.center_x_mm - p.width_x_mm / 2,
+                           p.center_x_mm + p.width_x_mm / 2, "bottom"))
+    if lifted is None:
+        raise InputError(f"scene {scene.name}: nothing lifts the specimen (no pusher and no "
+                         "lifted clamp)")
+    return tuple(sup), lifted
+
+
+def inclusion_from_scene(scene: Scene) -> tuple[str | None, dict[str, float], list[float]]:
+    """Inclusion kind, its parameters (C_x, W_x, C_z, W_z, E_a) and z node planes."""
+    g = scene.geometry
+    if scene.membrane is not None:
+        m = scene.membrane
+        if abs(m.width_mm - g.width_mm) > 1e-9:
+            raise InputError("the FE truth models a membrane spanning the full width only")
+        t = m.thickness_mm
+        params = {"C_x": m.center_x_mm, "W_x": m.length_mm / 2, "C_z": t / 2, "W_z": t / 2,
+                  "E_a": scene.materials.E_a_pa}
+        return "box", params, [t]
+    if scene.stiff_box is not None:
+        b = scene.stiff_box
+        return "box", {"C_x": 0.5 * (b.x_min_mm + b.x_max_mm),
+                       "W_x": 0.5 * (b.x_max_mm - b.x_min_mm),
+                       "E_a": scene.materials.E_a_pa}, []
+    return None, {}, []
+
+
+def problem_from_scene(scene: Scene, mesh: tuple[int, int, int] | None = None,
+                       levels: int = 32) -> BeamProblem:
+    """The FE problem of a scene (no effects: those enter as parameters, see
+    :func:`effect_parameters`)."""
+    g = scene.geometry
+    sup, lifted = supports_from_scene(scene)
+    kind, inc, zb = inclusion_from_scene(scene)
+    if scene.membrane is not None and "membrane_offset" in scene.effects:
+        off = scene.effects["membrane_offset"]
+        zb = zb + [off, off + scene.membrane.thickness_mm]
+    times = scene.times
+    t_hist = np.linspace(0.0, max(scene.duration_s, times[-1]), 4 * len(times) + 2)
+    lift = scene.load.lift_mm(t_hist)
+    defaults = {"E_b": scene.materials.E_b_pa}
+    defaults.update(inc)
+    model = scene.materials.model.replace("-", "_")
+    return BeamProblem(
+        length=g.length_mm, width=g.width_mm, thickness=g.thickness_mm,
+        mesh=tuple(int(v) for v in (mesh or scene.truth_mesh)), supports=sup,
+        lift_times=tuple(t_hist), lift_mm=tuple(lift), frame_times=tuple(times),
+        pins=tuple(map(tuple, scene.pins.array())), material=model, inclusion=kind,
+        force_from=lifted, defaults=defaults, z_breaks=tuple(zb), levels=levels)
+
+
+def effect_parameters(scene: Scene) -> dict[str, float]:
+    """Forward-model parameters that put the scene's concealed effects into the model."""
+    eff = scene.effects
+    out: dict[str, float] = {}
+    if "gravity" in eff:
+        out["density"] = scene.materials.density_kg_m3 * eff["gravity"]
+    if "clamp_slip" in eff:
+        out["clamp_slip"] = eff["clamp_slip"]
+    if "viscoelastic" in eff:
+        m = eff["viscoelastic"]
+        if not 0 < m < 1:
+            raise InputError(f"viscoelastic magnitude must be in (0, 1), got {m}")
+        out["visco_g"] = m / (1 - m)
+        out["visco_tau"] = scene.materials.relaxation_time_s
+    if "compressibility" in eff:
+        out["nu"] = eff["compressibility"]
+    if "actuator_error" in eff:
+        out["lift_scale"] = 1.0 + eff["actuator_error"]
+    if "membrane_offset" in eff:
+        if scene.membrane is None:
+            raise InputError("membrane_offset needs a membrane in the scene")
+        out["membrane_dz"] = eff["membrane_offset"]
+    return out
+
+
+def _pin_normals(model: ForwardModel, u: np.ndarray, pins: np.ndarray) -> np.ndarray:
+    """Deformed outward normals (F, P, 3) at top-face pins by central differences of the
+    interpolated surface positions."""
+    p = model.problem
+    X = pins
+    h = 0.25
+    lo = np.array([0.0, 0.0, 0.0])
+    hi = np.array([p.length, p.width, p.thickness])
+    offs = []
+    for ax in (0, 1):
+        e = np.zeros(3)
+        e[ax] = h
+        offs.append((np.clip(X + e, lo, hi), np.clip(X - e, lo, hi)))
+    from fem.element import locate_points
+
+    mesh = model.mesh()
+    pos = []
+    for a, b in offs:
+        la = locate_points(mesh.points, mesh.cells, a)
+        lb = locate_points(mesh.points, mesh.cells, b)
+        pos.append((a[None] + la.interpolate(u), b[None] + lb.interpolate(u)))
+    tx = pos[0][0] - pos[0][1]
+    ty = pos[1][0] - pos[1][1]
+    n = np.cross(tx, ty)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    # top-face pins look up (+z in the reference); flip any other face's normal outward
+    ref = np.where(X[:, 2:3] >= p.thickness - 1e-9, 1.0, -1.0)
+    return n * np.sign(np.sum(n * np.array([0, 0, 1.0]), axis=-1, keepdims=True)) * ref[None]
+
+
+def simulate(scene: Scene, mesh: tuple[int, int, int] | None = None) -> Truth:
+    """Solve the scene's FE truth and return it per frame (see :class:`Truth`)."""
+    scene.validate()
+    problem = problem_from_scene(scene, mesh)
+    fm = ForwardModel(problem)
+    params = effect_parameters(scene)
+    out = fm.predict(params, full_field=True)
+    m = fm.mesh()
+    u = out["u"]
+    pins = out["pins"]
+    full = fm.parameters(params)
+    lift_real = np.interp(scene.times, problem.lift_times,
+                          np.asarray(problem.lift_mm) * full["lift_scale"] + full["lift_offset"])
+    record: dict[str, Any] = {k: v for k, v in full.items()}
+    record.update(material=problem.material, truth_mesh=list(problem.mesh),
+                  mesh_cells=[len(np.unique(m.points[:, a])) - 1 for a in range(3)])
+    if "force" in out:
+        record["lift_force_N_max"] = float(np.abs(out["force"]).max())
+    return Truth(times=np.asarray(scene.times, float), points=m.points[None] + u,
+                 triangles=m.boundary_triangles(), X_ref=m.points.copy(), pins=pins,
+                 pin_normals=_pin_normals(fm, u, scene.pins.array()), lift_mm=lift_real,
+                 params=record, effects=dict(scene.effects), model="fem").check()

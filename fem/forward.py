@@ -1,0 +1,438 @@
+"""The forward model: named parameters -> simulated pin trajectories (and a load-cell force).
+
+A :class:`BeamProblem` is plain, picklable data describing a beam experiment: geometry and
+mesh, material, a possible stiff inclusion, supports (clamps, a lifted face or pusher,
+symmetry), the reported lift history, the frame times, the pins' material coordinates and
+whether a load cell measures the lift force. A :class:`ForwardModel` turns a dict of named
+parameters into predictions; it builds the FE model (mesh, reference geometry, sparsity,
+solver analysis) lazily once per process and reuses it for every call, so shipping it to a
+worker costs a few kilobytes.
+
+Parameters understood (any subset; the rest take the problem's defaults):
+
+=================  ======  =================================================  ==========
+name               unit    meaning                                            null value
+=================  ======  =================================================  ==========
+E_b                Pa      matrix Young's modulus
+E_a                Pa      inclusion Young's modulus
+C_x (alias C)      mm      inclusion centre along x
+W_x (alias W)      mm      inclusion half-length along x
+C_z, W_z           mm      inclusion centre / half-height along z (None: full height)
+density            kg/m^3  self-weight (gravity along -z), applied first        0
+clamp_compliance   mm/N    clamps slide along x with this compliance          0
+clamp_slip         mm      clamps slide towards the centre by this much at    0
+                           the peak lift, in proportion to the lift
+visco_g, visco_tau -, s    one Prony term on the isochoric part               g = 0
+nu                 -       Poisson's ratio (0.5: incompressible)              0.5
+lift_scale         -       the real lift is lift_scale * reported + offset    1
+lift_offset        mm                                                         0
+time_offset        s       the recording runs this late against the model     0
+membrane_dz        mm      the inclusion sits this far above its nominal z    0
+=================  ======  =================================================  ==========
+
+Predictions: ``{"pins": (T, P, 3) positions in the specimen frame, mm, "force": (T,) N}``
+(the force only when the problem names a load cell). Positions include the sag of frame 0
+when gravity is on, as a camera sees them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from softscope.errors import InputError
+
+PARAMETERS = {
+    "E_b": "Pa", "E_a": "Pa", "C_x": "mm", "W_x": "mm", "C_z": "mm", "W_z": "mm",
+    "density": "kg/m^3", "clamp_compliance": "mm/N", "visco_g": "", "visco_tau": "s",
+    "nu": "", "lift_scale": "", "lift_offset": "mm", "time_offset": "s",
+    "membrane_dz": "mm", "clamp_slip": "mm",
+}
+ALIASES = {"C": "C_x", "W": "W_x"}
+
+
+@dataclass(frozen=True)
+class Support:
+    """A boundary condition on the nodes with x in [x_min, x_max] (mm) on ``faces``.
+
+    kind: ``"clamp"`` (all components fixed), ``"lift"`` (uz follows the lift history; ux,
+    uy fixed if ``hold_xy`` else free) or ``"symmetry"`` (ux = 0).
+    faces: ``"all"`` (every node in the x-range, through the thickness), ``"bottom"``
+    (z = 0), ``"top"`` (z = H) or ``"end"`` (the end face x = x_min = x_max).
+    """
+
+    kind: str
+    x_min: float
+    x_max: float
+    faces: str = "all"
+    hold_xy: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("clamp", "lift", "symmetry"):
+            raise InputError(f"support kind must be clamp, lift or symmetry, got {self.kind!r}")
+        if self.faces not in ("all", "bottom", "top", "end"):
+            raise InputError(f"support faces must be all, bottom, top or end, got {self.faces!r}")
+        if self.x_max < self.x_min:
+            raise InputError(f"support x range [{self.x_min}, {self.x_max}] mm is empty")
+
+
+@dataclass(frozen=True)
+class BeamProblem:
+    """A beam experiment as the forward model needs it (mm, s, Pa).
+
+    ``lift_times``/``lift_mm`` is the reported lift history; ``frame_times`` the instants
+    to predict; ``pins`` (P, 3) material coordinates; ``force_from`` the index of the
+    support whose vertical reaction a load cell measures (None: no force observation).
+    ``inclusion``: None or ``"box"`` (C_x, W_x, C_z, W_z; the membrane is a thin box).
+    ``defaults``: values of the parameters not given to a call.
+    ``levels``: for rate-independent models, solve at this many lift levels and
+    interpolate (cubic spline in the lift) instead of solving every frame; 0 = every
+    distinct lift.
+    """
+
+    length: float
+    width: float
+    thickness: float
+    mesh: tuple[int, int, int]
+    supports: tuple[Support, ...]
+    lift_times: tuple[float, ...]
+    lift_mm: tuple[float, ...]
+    frame_times: tuple[float, ...]
+    pins: tuple[tuple[float, float, float], ...]
+    material: str = "neo_hookean"
+    inclusion: str | None = None
+    force_from: int | None = None
+    defaults: Mapping[str, float] = field(default_factory=dict)
+    x_breaks: tuple[float, ...] = ()
+    z_breaks: tuple[float, ...] = ()
+    blend: str = "geometric"
+    levels: int = 16
+    gravity_steps: int = 4
+    tol: float = 1e-8
+
+    def __post_init__(self) -> None:
+        for k in ("length", "width", "thickness"):
+            if not getattr(self, k) > 0:
+                raise InputError(f"beam {k} must be > 0 mm, got {getattr(self, k)}")
+        if len(self.lift_times) != len(self.lift_mm) or len(self.lift_times) < 2:
+            raise InputError("lift history needs at least two (time, lift) points of equal "
+                             "length")
+        if not np.all(np.isfinite(self.lift_times)) or not np.all(np.isfinite(self.lift_mm)):
+            raise InputError("lift history contains NaN or infinite values")
+        if np.any(np.diff(self.lift_times) <= 0):
+            raise InputError("lift history times must be strictly increasing")
+        if len(self.frame_times) < 1 or not np.all(np.isfinite(self.frame_times)):
+            raise InputError("frame times must be a non-empty list of finite numbers")
+        if np.any(np.diff(self.frame_times) <= 0):
+            raise InputError("frame times must be strictly increasing")
+        P = np.asarray(self.pins, float).reshape(-1, 3)
+        box = np.array([self.length, self.width, self.thickness])
+        if np.any(P < -1e-9) or np.any(P > box + 1e-9):
+            raise InputError("pin material coordinates must lie inside the specimen box")
+        if not any(s.kind in ("clamp", "lift") for s in self.supports):
+            raise InputError("the beam needs at least one clamp or lifted support")
+        if self.force_from is not None and not (0 <= self.force_from < len(self.supports)):
+            raise InputError(f"force_from {self.force_from} is not a support index")
+        for k in self.defaults:
+            _canonical(k)
+        object.__setattr__(self, "defaults", dict(self.defaults))
+
+    def with_defaults(self, **kw: float) -> "BeamProblem":
+        d = dict(self.defaults)
+        d.update({_canonical(k): float(v) for k, v in kw.items()})
+        return dataclasses.replace(self, defaults=d)
+
+
+def _canonical(name: str) -> str:
+    name = ALIASES.get(name, name)
+    if name not in PARAMETERS:
+        raise InputError(f"unknown forward-model parameter {name!r}; known: "
+                         f"{', '.join(list(PARAMETERS) + list(ALIASES))}")
+    return name
+
+
+def _planes(n: int, length: float, breaks: Sequence[float]) -> np.ndarray:
+    """Node planes from 0 to length: n uniform cells, with a plane on every break (the
+    nearest plane moved onto it when within 0.3 of a cell, a plane inserted otherwise)."""
+    xs = list(np.linspace(0.0, length, n + 1))
+    h = length / n
+    for b in sorted(set(float(v) for v in breaks)):
+        if not 0 < b < length:
+            continue
+        arr = np.asarray(xs)
+        i = int(np.argmin(np.abs(arr - b)))
+        if abs(arr[i] - b) < 1e-9 * length:
+            continue
+        if abs(arr[i] - b) <= 0.3 * h and 0 < i < len(xs) - 1:
+            xs[i] = b
+        else:
+            xs.append(b)
+    return np.unique(np.asarray(xs))
+
+
+class ForwardModel:
+    """Callable forward model: ``model(params) -> {"pins": ..., "force": ...}``.
+
+    Picklable; the FE set-up is rebuilt lazily in each process (once) and cached.
+    """
+
+    def __init__(self, problem: BeamProblem):
+        self.problem = problem
+        self._cache: dict[str, Any] = {}
+        self._pid = None
+
+    def __getstate__(self):
+        return {"problem": self.problem}
+
+    def __setstate__(self, state):
+        self.problem = state["problem"]
+        self._cache = {}
+        self._pid = None
+
+    # ------------------------------------------------------------------ set-up
+    def parameters(self, params: Mapping[str, float] | None = None) -> dict[str, float]:
+        """The full parameter set: problem defaults, overridden by ``params``."""
+        full = {"density": 0.0, "clamp_compliance": 0.0, "visco_g": 0.0, "visco_tau": 1.0,
+                "nu": 0.5, "lift_scale": 1.0, "lift_offset": 0.0, "time_offset": 0.0,
+                "membrane_dz": 0.0, "clamp_slip": 0.0}
+        full.update(self.problem.defaults)
+        for k, v in (params or {}).items():
+            v = float(v)
+            if not np.isfinite(v):
+                raise InputError(f"parameter {k} = {v} is not finite")
+            full[_canonical(k)] = v
+        if "E_b" not in full:
+            raise InputError("the forward model needs E_b (Pa): give it or set a default")
+        if full["E_b"] <= 0 or full.get("E_a", 1.0) <= 0:
+            raise InputError("moduli must be > 0 Pa")
+        return full
+
+    def mesh(self):
+        if "mesh" not in self._cache:
+            from fem.mesh import box_mesh
+
+            p = self.problem
+            nx, ny, nz = p.mesh
+            xb = [b for s in p.supports for b in (s.x_min, s.x_max)] + list(p.x_breaks)
+            xs = _planes(nx, p.length, xb)
+            zs = _planes(nz, p.thickness, p.z_breaks)
+            self._cache["mesh"] = box_mesh(p.length, p.width, p.thickness, len(xs) - 1, ny,
+                                           len(zs) - 1, x_breaks=xs, z_breaks=zs)
+        return self._cache["mesh"]
+
+    def _support_nodes(self, s: Support) -> np.ndarray:
+        pts = self.mesh().points
+        p = self.problem
+        tol = 1e-6 * p.length
+        m = (pts[:, 0] >= s.x_min - tol) & (pts[:, 0] <= s.x_max + tol)
+        if s.faces == "bottom":
+            m &= np.abs(pts[:, 2]) < tol
+        elif s.faces == "top":
+            m &= np.abs(pts[:, 2] - p.thickness) < tol
+        elif s.faces == "end":
+            m &= np.abs(pts[:, 0] - s.x_min) < tol
+        idx = np.flatnonzero(m)
+        if idx.size == 0:
+            raise InputError(f"support {s.kind} on x in [{s.x_min}, {s.x_max}] mm ({s.faces}) "
+                             "holds no mesh node")
+        return idx
+
+    def build(self, params: Mapping[str, float]):
+        """The :class:`fem.Model` for a full parameter set (cached geometry and sparsity)."""
+        from fem.materials import NeoHookean, Viscoelastic, make_material
+        from fem.model import History, Model
+        from fem.regions import Box
+
+        p = self.problem
+        nu = params["nu"]
+        if p.material in ("neo_hookean", "neo-hookean"):
+            mat = NeoHookean(nu=nu)
+        else:
+            mat = make_material(p.material, nu=None if nu >= 0.5 else nu)
+        if params["visco_g"] > 0:
+            if not isinstance(mat, NeoHookean):
+                raise InputError("viscoelasticity needs the neo_hookean material")
+            mat = Viscoelastic(mat, prony=((params["visco_g"], params["visco_tau"]),))
+        model = Model(self.mesh(), mat, E=params["E_b"], linear_solver="auto")
+        # share the per-process caches (reference geometry, sparsity patterns, solver analysis)
+        shared = self._cache.setdefault("shared", {})
+        if "geo" in shared:
+            model._geo = shared["geo"]
+        else:
+            shared["geo"] = model.geometry
+        model._patterns = shared.setdefault("patterns", {})
+        model._locations = shared.setdefault("locations", {})
+        if p.inclusion is not None:
+            if "E_a" not in params or "C_x" not in params or "W_x" not in params:
+                raise InputError("an inclusion needs E_a, C_x and W_x (defaults or parameters)")
+            cz = params.get("C_z")
+            if cz is not None:
+                cz = cz + params["membrane_dz"]
+            shape = Box(center_x=params["C_x"], half_x=max(params["W_x"], 0.0), center_z=cz,
+                        half_z=None if params.get("W_z") is None else max(params["W_z"], 0.0))
+            model.add_region(shape, params["E_a"], blend=p.blend)
+        lift = History(tuple(p.lift_times), tuple(p.lift_mm))
+        comp = params["clamp_compliance"]
+        peak = float(np.max(np.abs(p.lift_mm))) or 1.0
+        slip_hist = History(tuple(p.lift_times), tuple(np.asarray(p.lift_mm, float) / peak))
+        for i, s in enumerate(p.supports):
+            nodes = self._support_nodes(s)
+            if s.kind == "clamp" and params["clamp_slip"] != 0:
+                # slides towards the centre in proportion to the lift (y, z held)
+                inward = 1.0 if 0.5 * (s.x_min + s.x_max) < 0.5 * p.length else -1.0
+                model.prescribe(nodes, ux=inward * params["clamp_slip"], uy=0.0, uz=0.0,
+                                history=slip_hist, release_during_gravity=False,
+                                name=f"support{i}")
+            elif s.kind == "clamp":
+                if comp > 0:
+                    model.clamp(nodes, components="yz")
+                    model.spring(nodes, k=(1.0 / comp, 0, 0), name=f"support{i}")
+                else:
+                    model.clamp(nodes)
+                    model.bcs[-1] = dataclasses.replace(model.bcs[-1], name=f"support{i}")
+            elif s.kind == "symmetry":
+                model.symmetry(nodes, "x")
+                model.bcs[-1] = dataclasses.replace(model.bcs[-1], name=f"support{i}")
+            else:
+                ux = uy = 0.0 if s.hold_xy else None
+                model.prescribe(nodes, ux=ux, uy=uy, uz=1.0, history=lift,
+                                name=f"support{i}")
+        if params["density"] > 0:
+            model.set_gravity(params["density"])
+        return model
+
+    # ------------------------------------------------------------------ evaluation
+    def __call__(self, params: Mapping[str, float]) -> dict[str, np.ndarray]:
+        return self.predict(params)
+
+    def predict(self, params: Mapping[str, float] | None = None,
+                full_field: bool = False) -> dict[str, np.ndarray]:
+        """Predictions for the parameters (problem defaults for the rest).
+
+        ``full_field`` adds ``"u"`` (T, N, 3), the nodal displacements of :meth:`mesh`."""
+        if self._pid != os.getpid():
+            self._cache = {}
+            self._pid = os.getpid()
+        full = self.parameters(params)
+        p = self.problem
+        model = self.build(full)
+        X = np.asarray(p.pins, float).reshape(-1, 3)
+        t_frames = np.asarray(p.frame_times, float) + full["time_offset"]
+        scale, offset = full["lift_scale"], full["lift_offset"]
+        lift_hist = np.asarray(p.lift_mm, float) * scale + offset
+        lift_at = np.interp(t_frames, p.lift_times, lift_hist)
+        # the model's lift BCs follow History(lift_times, lift_mm); reparametrise the
+        # pseudo-time by the lift value itself for rate-independent solves.
+        rate_dependent = full["visco_g"] > 0
+        if rate_dependent:
+            sol, t_solve = self._solve_in_time(model, t_frames, scale, offset, X)
+            pins = X[None] + sol.keypoints
+            force = self._force(sol) if p.force_from is not None else None
+            out = self._pack(pins, force)
+            if full_field:
+                out["u"] = sol.u
+            return out
+        levels = np.unique(lift_at)
+        if p.levels and len(levels) > p.levels:
+            levels = np.linspace(min(lift_at.min(), 0.0), lift_at.max(), p.levels)
+        sol = self._solve_levels(model, levels, X)
+        load = sol.stage == "load"
+        kp = sol.keypoints[load]
+        lv = sol.times[load]
+        pins_lv = X[None] + kp
+        force_lv = self._force(sol)[load] if p.force_from is not None else None
+        pins = _interp_levels(lv, pins_lv, lift_at)
+        force = None if force_lv is None else _interp_levels(lv, force_lv[:, None], lift_at)[:, 0]
+        out = self._pack(pins, force)
+        if full_field:
+            out["u"] = _interp_levels(lv, sol.u[load], lift_at)
+        return out
+
+    def _pack(self, pins, force):
+        out = {"pins": pins}
+        if force is not None:
+            out["force"] = force
+        return out
+
+    def _force(self, sol) -> np.ndarray:
+        return sol.reactions[f"support{self.problem.force_from}"][:, 2]
+
+    def _retime(self, model, history_for) -> None:
+        """Give every moving support the history ``history_for(v)``: v = 1 for a lifted
+        support, 1 / peak lift for a slipping clamp (whose amplitude is its slip at peak)."""
+        p = self.problem
+        peak = float(np.max(np.abs(p.lift_mm))) or 1.0
+        kinds = {f"support{i}": s.kind for i, s in enumerate(p.supports)}
+        bcs = []
+        for b in model.bcs:
+            if b.history is not None:
+                v = 1.0 if kinds.get(b.name) == "lift" else 1.0 / peak
+                b = dataclasses.replace(b, history=history_for(v))
+            bcs.append(b)
+        model.bcs = bcs
+
+    def _solve_levels(self, model, levels: np.ndarray, X: np.ndarray):
+        """Quasi-static solve at lift levels (pseudo-time = lift in mm)."""
+        from fem.model import History
+
+        # the pseudo-time is the (real) lift itself: lifted supports follow s, slipping
+        # clamps s / peak
+        self._retime(model, lambda v: History((-1e6, 1e6), (-1e6 * v, 1e6 * v)))
+        return model.solve_static(np.asarray(levels, float), keypoints=X,
+                                  gravity_steps=self.problem.gravity_steps, tol=self.problem.tol)
+
+    def _solve_in_time(self, model, t_frames, scale, offset, X):
+        from fem.model import History
+
+        p = self.problem
+        real = np.asarray(p.lift_mm, float) * scale + offset
+        self._retime(model, lambda v: History(tuple(p.lift_times), tuple(real * v)))
+        sol = model.solve_static(t_frames, keypoints=X, gravity_steps=p.gravity_steps,
+                                 tol=p.tol)
+        # pick the frames out of the solved times
+        load = sol.stage == "load"
+        idx = np.searchsorted(sol.times[load], t_frames)
+        kp = sol.keypoints[load][idx]
+        reac = {k: v[load][idx] for k, v in sol.reactions.items()}
+        sol = dataclasses.replace(sol, keypoints=kp, reactions=reac, u=sol.u[load][idx])
+        return sol, t_frames
+
+
+def _interp_levels(levels: np.ndarray, values: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Cubic-spline interpolation of values (L, ...) given at increasing levels (L,)."""
+    from scipy.interpolate import CubicSpline
+
+    if len(levels) == 1:
+        return np.repeat(values[:1], len(x), axis=0)
+    if len(levels) < 4:
+        flat = values.reshape(len(levels), -1)
+        out = np.stack([np.interp(x, levels, flat[:, j]) for j in range(flat.shape[1])], axis=1)
+        return out.reshape((len(x),) + values.shape[1:])
+    cs = CubicSpline(levels, values, axis=0)
+    return cs(np.clip(x, levels[0], levels[-1]))
+
+
+def paper_beam_problem(n_levels: int = 10, mesh: tuple[int, int, int] = (20, 6, 4),
+                       E_b: float = 1e3, E_a: float | None = 1e6, C: float = 40.0,
+                       W: float = 10.0, keypoints: np.ndarray | None = None,
+                       force: bool = True, material: str = "neo_hookean") -> BeamProblem:
+    """The paper's beam: 50 x 25 x 3 mm, face x = 0 clamped, face x = 50 lifted 30 mm
+    (ux = uy = 0 there) in ``n_levels`` equal levels; the lifted face's vertical reaction
+    is the load cell. Key points default to the top edge y = 0 at x = 5, 10, ..., 50."""
+    kp = keypoints if keypoints is not None else \
+        np.array([[x, 0.0, 3.0] for x in np.arange(5.0, 50.1, 5.0)])
+    lifts = np.linspace(30.0 / n_levels, 30.0, n_levels)
+    defaults = {"E_b": E_b}
+    if E_a is not None:
+        defaults.update(E_a=E_a, C_x=C, W_x=W)
+    return BeamProblem(
+        length=50.0, width=25.0, thickness=3.0, mesh=mesh,
+        supports=(Support("clamp", 0.0, 0.0, "end"), Support("lift", 50.0, 50.0, "end", True)),
+        lift_times=(0.0, float(n_levels)), lift_mm=(0.0, 30.0),
+        frame_times=tuple(np.arange(1.0, n_levels + 1)), pins=tuple(map(tuple, kp)),
+        material=material, inclusion="box" if E_a is not None else None,
+        force_from=1 if force else None, defaults=defaults, levels=0)
