@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from softscope.errors import InputError
+from softscope.errors import ComputationError, InputError
 
 __all__ = ["Outcome", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor"]
 
@@ -92,7 +92,11 @@ class SerialExecutor:
         if not callable(simulate):
             raise InputError(f"simulate must be callable, got {type(simulate).__name__}")
         self.simulate = simulate
-        _setup(simulate)
+        try:
+            _setup(simulate)
+        except Exception as e:  # noqa: BLE001
+            raise ComputationError(f"the forward model's setup() failed: "
+                                   f"{type(e).__name__}: {e}") from e
 
     def run(self, jobs: Sequence[Job]) -> Iterator[Outcome]:
         for key, params in jobs:
@@ -198,15 +202,29 @@ class ProcessExecutor:
         while queue or isolate or running:
             pool = self._ensure_pool()
             # fill the free slots: suspects alone, others up to n_slots
-            while not any(iso for (_, _, iso) in running.values()):
-                if isolate and not running:
-                    job = isolate.popleft()
-                    running[pool.submit(_run_in_worker, job[1])] = (job, time.time(), True)
-                    break
-                if isolate or not queue or len(running) >= self.n_slots:
-                    break
-                job = queue.popleft()
-                running[pool.submit(_run_in_worker, job[1])] = (job, time.time(), False)
+            job = None
+            try:
+                while not any(iso for (_, _, iso) in running.values()):
+                    if isolate and not running:
+                        job = isolate.popleft()
+                        running[pool.submit(_run_in_worker, job[1])] = (job, time.time(), True)
+                        break
+                    if isolate or not queue or len(running) >= self.n_slots:
+                        break
+                    job = queue.popleft()
+                    running[pool.submit(_run_in_worker, job[1])] = (job, time.time(), False)
+                    job = None
+            except cf.process.BrokenProcessPool:
+                # the pool died before running anything: workers die at start-up
+                if job is not None:
+                    now = time.time()
+                    yield Outcome(job[0], None, "worker processes die at start-up (the model's "
+                                  "setup() failed or crashed)", None, now, now)
+                for fut, (j, t0, iso) in list(running.items()):
+                    (isolate if iso else queue).appendleft(j)
+                running.clear()
+                self._kill_pool()
+                continue
             wait_for = None
             if self.timeout is not None:
                 first_deadline = min(t0 for (_, t0, _) in running.values()) + self.timeout

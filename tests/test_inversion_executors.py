@@ -140,3 +140,21 @@ def test_a_budget_smaller_than_the_reserves_still_runs_the_design():
     assert res.n_evaluations <= 8
     assert res.evaluations_by_phase["design"] == 8
     assert set(res.status.values()) <= {"not assessed", "identified"}
+
+
+class BadSetup:
+    def setup(self):
+        raise OSError("mesh file missing")
+
+    def __call__(self, p):
+        return np.zeros(2)
+
+
+def test_a_setup_that_fails_is_reported_not_hung():
+    from softscope.errors import ComputationError
+
+    with pytest.raises(ComputationError, match="mesh file missing"):
+        SerialExecutor(BadSetup())
+    with ProcessExecutor(BadSetup(), n_workers=1) as exe:
+        out = list(exe.run([(0, {"x": 0.0})]))
+    assert len(out) == 1 and "start-up" in out[0].error
