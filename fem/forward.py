@@ -110,7 +110,7 @@ class BeamProblem:
     x_breaks: tuple[float, ...] = ()
     z_breaks: tuple[float, ...] = ()
     blend: str = "geometric"
-    levels: int = 16
+    levels: int = 20
     gravity_steps: int = 4
     tol: float = 1e-8
 
@@ -338,7 +338,10 @@ class ForwardModel:
             return out
         levels = np.unique(lift_at)
         if p.levels and len(levels) > p.levels:
-            levels = np.linspace(min(lift_at.min(), 0.0), lift_at.max(), p.levels)
+            # Chebyshev-Lobatto spacing: dense near the ends, where the response bends most
+            lo, hi = min(lift_at.min(), 0.0), lift_at.max()
+            k = np.arange(p.levels)
+            levels = lo + (hi - lo) * 0.5 * (1 - np.cos(np.pi * k / (p.levels - 1)))
         sol = self._solve_levels(model, levels, X)
         load = sol.stage == "load"
         kp = sol.keypoints[load]

@@ -1,0 +1,71 @@
+"""The forward model: parameters in, pin trajectories out; picklable, set up once."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fem.forward import BeamProblem, ForwardModel, Support, paper_beam_problem
+from softscope.errors import InputError
+
+REF = Path(__file__).parent / "data" / "reference_fe"
+
+
+def test_paper_beam_forward_matches_peer_and_survives_pickling():
+    ref = json.loads((REF / "A_abnormal_Eb1e3_Ea1e6.json").read_text())
+    X = np.array([k["X"] for k in ref["keypoints"].values()])
+    U = np.array([k["u"] for k in ref["keypoints"].values()]).transpose(1, 0, 2)
+    fm = ForwardModel(paper_beam_problem(keypoints=X))
+    out = fm({"E_b": 1e3, "E_a": 1e6, "C": 40.0, "W": 10.0})
+    assert np.abs(out["pins"] - (X + U[1:])).max() < 1e-6
+    np.testing.assert_allclose(out["force"], np.array(ref["reaction"])[1:, 2], rtol=1e-6)
+    blob = pickle.dumps(fm)
+    assert len(blob) < 20_000  # the mesh and solver caches are not shipped
+    again = pickle.loads(blob)({"E_b": 1e3, "E_a": 1e6, "C": 40.0, "W": 10.0})
+    np.testing.assert_array_equal(again["pins"], out["pins"])
+
+
+def _experiment_problem(levels):
+    sup = (Support("clamp", 0, 10), Support("clamp", 90, 100), Support("lift", 47, 53, "bottom"))
+    t = np.linspace(0, 2, 9)
+    lift = 30 * np.sin(np.pi * t / 2) ** 2
+    pins = [(x, 2.5, 3.0) for x in np.linspace(12, 88, 9)]
+    frames = np.linspace(0.05, 1.95, 25)
+    return BeamProblem(100, 25, 3, (20, 2, 2), sup, tuple(t), tuple(lift), tuple(frames),
+                       tuple(pins), inclusion="box", force_from=2,
+                       defaults={"E_b": 4e5, "E_a": 1.2e8, "C_x": 50, "W_x": 20, "C_z": 0.25,
+                                 "W_z": 0.25},
+                       z_breaks=(0.5,), levels=levels)
+
+
+def test_level_interpolation_matches_solving_every_frame():
+    direct = ForwardModel(_experiment_problem(levels=0)).predict()
+    interp = ForwardModel(_experiment_problem(levels=12)).predict()
+    assert np.abs(direct["pins"] - interp["pins"]).max() < 1e-3  # mm, with 12 levels
+    np.testing.assert_allclose(direct["force"], interp["force"], rtol=2e-3,
+                               atol=1e-3 * np.abs(direct["force"]).max())
+
+
+def test_effect_parameters_have_null_values():
+    fm = ForwardModel(_experiment_problem(levels=12))
+    base = fm.predict()["pins"]
+    nulls = {"density": 0.0, "clamp_slip": 0.0, "clamp_compliance": 0.0, "visco_g": 0.0,
+             "lift_scale": 1.0, "lift_offset": 0.0, "membrane_dz": 0.0, "nu": 0.5}
+    np.testing.assert_allclose(fm.predict(nulls)["pins"], base, atol=1e-9)
+    moved = fm.predict({"lift_scale": 1.05})["pins"]
+    assert abs(moved[:, 4, 2].max() - base[:, 4, 2].max()) > 1.0
+
+
+def test_bad_parameters_are_named():
+    fm = ForwardModel(paper_beam_problem())
+    with pytest.raises(InputError, match="unknown forward-model parameter 'Eb'"):
+        fm({"Eb": 1e3})
+    with pytest.raises(InputError, match="not finite"):
+        fm({"E_b": float("nan")})
+    with pytest.raises(InputError, match="lift history"):
+        BeamProblem(50, 25, 3, (4, 2, 2), (Support("clamp", 0, 0, "end"),), (0.0,), (0.0,),
+                    (1.0,), ((1.0, 1.0, 3.0),))
