@@ -160,26 +160,36 @@ class Combination:
 
 @dataclass(frozen=True)
 class Equivalence:
-    """Evaluated points whose loss equals the best within ``delta_chi2``."""
+    """Evaluated points whose loss equals the best within ``delta_chi2``.
+
+    ``connected`` is True for the best point's own family (reachable along its flat
+    directions), False for a separate optimum that fits as well (reported, not dropped).
+    """
 
     n_points: int
     delta_chi2: float
-    ranges: dict[str, tuple[float, float]]   # physical min, max over the equivalent set
+    ranges: dict[str, tuple[float, float]]   # physical min, max over the family
     trial_ids: tuple[int, ...]
+    connected: bool = True
 
     def text(self, space: Space) -> str:
         parts = []
         for n, (a, b) in self.ranges.items():
             u = space[n].unit
-            parts.append(f"{n} from {_fmt(a)} to {_fmt(b)}{(' ' + u) if u else ''}")
-        return (f"{self.n_points} evaluated points fit as well as the best (chi2 within "
-                f"{self.delta_chi2:.3g}): " + ", ".join(parts)
-                + " - equivalent optima, not one answer")
+            span = _fmt(a) if a == b else f"from {_fmt(a)} to {_fmt(b)}"
+            parts.append(f"{n} {span}{(' ' + u) if u else ''}")
+        if self.connected:
+            return (f"{self.n_points} evaluated points fit as well as the best (chi2 within "
+                    f"{self.delta_chi2:.3g}): " + ", ".join(parts)
+                    + " - equivalent optima, not one answer")
+        return (f"a separate optimum fits as well ({self.n_points} evaluated points, chi2 "
+                f"within {self.delta_chi2:.3g} of the best): " + ", ".join(parts)
+                + " - the data cannot tell it from the best")
 
     def to_dict(self) -> dict:
         return {"n_points": self.n_points, "delta_chi2": self.delta_chi2,
                 "ranges": {k: list(v) for k, v in self.ranges.items()},
-                "trial_ids": list(self.trial_ids)}
+                "trial_ids": list(self.trial_ids), "connected": self.connected}
 
 
 @dataclass(frozen=True)
@@ -523,20 +533,39 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
     if callable(trials):  # evaluated after the scans, so their points count too
         trials = trials()
     ok = [t for t in trials if t.status == "ok" and t.loss is not None]
-    close = [t for t in ok if t.loss <= chi2 + delta]
-    if len(close) >= 2:
-        Zc = np.array([t.z for t in close])
+    close = sorted((t for t in ok if t.loss <= chi2 + delta), key=lambda t: (t.loss, t.trial_id))
+    # group them into families: points reachable from each other along flat directions have
+    # the same stiff coordinates (s_k v_k . dz small); a point that fits as well but differs
+    # in a stiff coordinate is a different optimum (e.g. the two materials' labels swapped)
+    W = s[stiff_idx, None] * Vt[stiff_idx] if stiff_idx else np.zeros((0, p))
+    zbest_a = za.copy()
+    families: list[tuple[bool, list[Trial]]] = []
+    rest = list(close)
+    ref, first = zbest_a, True
+    while rest:
+        fam, other = [], []
+        for t in rest:
+            d = W @ (np.asarray(t.z, dtype=float)[active] - ref)
+            (fam if float(d @ d) <= 4.0 * delta else other).append(t)
+        if fam:
+            families.append((first, fam))
+        if not other:
+            break
+        ref, first, rest = np.asarray(other[0].z, dtype=float)[active], False, other
+    for connected, fam in families:
+        Zc = np.array([t.z for t in fam])
         ranges = {}
         for j, i in enumerate(active):
             spread = float(Zc[:, i].max() - Zc[:, i].min())
             est = estimates[space.names[i]]
             tol = max(10 * (est.sigma_z or 0.0), 0.02 * (hi[j] - lo[j]))
-            if spread > tol:
+            if spread > tol or not connected:
                 par = space.parameters[i]
                 ranges[par.name] = (float(par.from_search(Zc[:, i].min())),
                                     float(par.from_search(Zc[:, i].max())))
-        if ranges:
-            eqs.append(Equivalence(len(close), delta, ranges, tuple(t.trial_id for t in close)))
+        if ranges and (len(fam) >= 2 or not connected):
+            eqs.append(Equivalence(len(fam), delta, ranges, tuple(t.trial_id for t in fam),
+                                   connected))
     return IdentifiabilityReport(
         estimates=estimates, flat_directions=tuple(flats), combinations=tuple(combos),
         equivalences=tuple(eqs), chi2=chi2, dof=dof, singular_values=tuple(float(x) for x in s),

@@ -65,6 +65,12 @@ def test_without_force_ratio_recovered_and_moduli_reported_not_identifiable():
     # scanned out to the search bounds on both sides: 1e2 .. 1e10 Pa are all equally good
     lo, hi = rep.estimates["E_b"].interval
     assert lo < 1e3 and hi > 1e9
+    # the polish restarts also found the label-swapped optimum (the stiffer material as a
+    # box [0, 25] mm): reported as a separate, equally good optimum, not dropped
+    sep = [q for q in rep.equivalences if not q.connected]
+    assert len(sep) == 1 and "separate optimum" in text
+    assert rel(sep[0].ranges["E_a"][0] / sep[0].ranges["E_b"][0], 5.0) < 2e-3
+    assert rel(sep[0].ranges["C"][0] + sep[0].ranges["W"][0], 25.0) < 2e-3
 
 
 def test_box_at_the_end_edge_identified_width_not_with_equivalent_optima():
