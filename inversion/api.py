@@ -175,7 +175,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
              n_workers: int | None = None, timeout: float | None = None,
              journal: str | None = None, seed: int = 0, polish: bool = True,
              polish_budget: int | None = None, polish_starts: int = 4,
-             good_fit: float | None = None,
+             good_fit: float | None = None, stall_window: int = 8,
              identify: bool = True, scan: bool = True,
              rel_step: float = 1e-6, callback: Callable[[Progress], None] | None = None,
              **optimizer_options: Any) -> InversionResult:
@@ -217,6 +217,9 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         Stop restarting once the reduced chi-square is at most this. None (default): use
         every start the budget allows, since a local minimum of noise-free or very precise
         data can look like a good fit.
+    stall_window : int
+        A polish run whose chi2 did not halve over this many Jacobians gives way to the
+        next start (0: never).
     identify : bool
         Evaluate the identifiability report (a Jacobian and flat-direction scans).
     scan : bool
@@ -296,8 +299,11 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                     left = cap - counter()
                     if left < 2 * (p + 1):
                         break
+                    # a stuck run gives way to the next start; the last one runs to the end
+                    more = i < len(starts) - 1
                     results.append(run_polish(evaluate, z0, active, space.lower, space.upper,
-                                              left, rel_step=rel_step, counter=counter))
+                                              left, rel_step=rel_step, counter=counter,
+                                              stall_window=stall_window if more else 0))
                     if good_fit is not None and min(r.loss for r in results) / dof <= good_fit:
                         break
                 if results:

@@ -26,6 +26,10 @@ class OutOfBudget(Exception):
     """The simulation budget of the polish is spent."""
 
 
+class Stalled(Exception):
+    """The loss stopped falling: the run is stuck (a local minimum's slow valley)."""
+
+
 @dataclass(frozen=True)
 class PolishResult:
     """Outcome of :func:`polish`.
@@ -122,6 +126,7 @@ def finite_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.nda
 def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.ndarray,
            upper: np.ndarray, budget: int, *, rel_step: float = 1e-6, ftol: float = 1e-10,
            xtol: float = 1e-10, gtol: float = 1e-10, x_scale: Any = "jac",
+           stall_window: int = 0, stall_factor: float = 0.5,
            counter: Callable[[], int] = lambda: 0) -> PolishResult:
     """Trust-region reflective least squares from ``z0`` within ``budget`` new simulations.
 
@@ -140,6 +145,9 @@ def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.
         Maximum number of new simulations.
     counter : callable
         Returns the number of new simulations run so far (for the budget).
+    stall_window, stall_factor : int, float
+        Stop early when the best chi2 is above ``stall_factor`` times its value
+        ``stall_window`` Jacobians ago (0: never), so that a restart can use the budget.
     """
     active = np.asarray(active, dtype=int)
     z0 = np.asarray(z0, dtype=float)
@@ -171,10 +179,18 @@ def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.
         worst[0] = max(worst[0], float(r @ r))
         return r
 
+    history: list[float] = []
+
     def jac(x: np.ndarray) -> np.ndarray:
         z = full(x)
         if spent() + p > budget:
             raise OutOfBudget
+        if stall_window:
+            best_now = min(float(v[1] @ v[1]) for v in seen.values())
+            history.append(best_now)
+            if (len(history) > stall_window
+                    and best_now > stall_factor * history[-1 - stall_window]):
+                raise Stalled
         J, _ = finite_difference_jacobian(evaluate, z, active, lower, upper, rel_step)
         n_jac[0] += 1
         last_jac.clear()
@@ -202,6 +218,9 @@ def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.
         message = sol.message
     except OutOfBudget:
         message = "stopped: polish budget spent" if p else "no continuous parameter to polish"
+    except Stalled:
+        message = (f"stopped: chi2 fell by less than {1 / stall_factor:.3g}x over the last "
+                   f"{stall_window} Jacobians")
     except RuntimeError as e:
         message = f"stopped: {e}"
     key = min(seen, key=lambda k: float(seen[k][1] @ seen[k][1]))
