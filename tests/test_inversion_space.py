@@ -115,3 +115,21 @@ def test_bad_sigma_is_an_input_error(sigma, words):
         ObservationBlock("pins", np.zeros(3), sigma)
     for w in words:
         assert w in str(e.value)
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    (dict(budget=0), ["budget"]),
+    (dict(executor="gpu"), ["executor", "gpu"]),
+    (dict(acquisition="pi"), ["acquisition", "mgf"]),
+    (dict(batch_size=0), ["batch_size"]),
+    (dict(polish_budget=500), ["polish_budget"]),
+])
+def test_optimize_rejects_bad_arguments_with_input_errors(kwargs, words):
+    from inversion import optimize
+    from inversion.problems import Rosenbrock
+
+    prob = Rosenbrock()
+    with pytest.raises(InputError) as e:
+        optimize(prob, prob.space, prob.observations(), **{"budget": 10, **kwargs})
+    for w in words:
+        assert w in str(e.value)
