@@ -181,6 +181,28 @@ def main() -> None:
     print(f"sub-pixel accuracy, frame 0, left: disc fit {rms_ours:.4f} px RMS per coordinate "
           f"({len(proj0)} pins); SimpleBlobDetector (defaults) {rms_blob:.4f} px on the "
           f"{n_blob} pins it found")
+    # Over the whole lift (pins tilted, foreshortened, next to the rig): every 6th frame.
+    projs = np.asarray(truth["pins_px"]["left"])
+    frames_sel = range(0, len(left), 6)
+    ours_all, blob_all, blob_n = [], [], 0
+    trk = PinTracker(info.n_pins)
+    trk.start(left[0])
+    uv_all = [trk._first.uv]
+    for f in range(1, len(left)):
+        uv_all.append(trk.step(left[f], f)[0])
+    uv_all = np.stack(uv_all)
+    for f in frames_sel:
+        e_o = uv_all[f] - projs[f]
+        ours_all.append(e_o[np.isfinite(e_o).all(1)])
+        rb, nb = blob_detector_accuracy(left[f], projs[f])
+        if nb:
+            blob_all.append((rb, nb))
+            blob_n += nb
+    eo = np.concatenate(ours_all)
+    rb_all = np.sqrt(sum(r * r * n for r, n in blob_all) / max(blob_n, 1))
+    print(f"sub-pixel accuracy, every 6th frame over the lift, left: disc fit "
+          f"{np.sqrt(np.mean(eo ** 2)):.4f} px ({len(eo)} pin-frames); SimpleBlobDetector "
+          f"{rb_all:.4f} px ({blob_n} of {len(eo)} pin-frames found within 2 px)")
 
     # Triangulation alone: exact projections plus 0.03 px noise, all frames.
     T = np.asarray(truth["pins_mm"]).reshape(-1, 3)
@@ -224,7 +246,7 @@ def main() -> None:
                   f"{r3['id_correct']:.4f}; frame: {r3['frame_defined_by']}")
             best = r3
     print(f"tracking: rms_3d_mm={best['rms_3d_mm']:.4f} id_correct={best['id_correct']:.4f} "
-          f"fps={sp['fps_wall']:.0f}")
+          f"fps={sp['fps_cpu']:.0f}")
     if tmp is not None:
         tmp.cleanup()
 

@@ -119,17 +119,19 @@ def find_seeds(response: np.ndarray, radius_px: float, threshold: float,
     k = max(3, 2 * int(round(0.75 * radius_px)) + 1)
     dil = cv2.dilate(r, np.ones((k, k), np.uint8))
     mask = (r >= dil) & (r > threshold)
+    # Plateaus give several equal maxima side by side: keep the first of each (no other
+    # maximum just above it or to its left).
+    dup = np.zeros_like(mask)
+    dup[1:, :] |= mask[:-1, :]
+    dup[:, 1:] |= mask[:, :-1]
+    dup[1:, 1:] |= mask[:-1, :-1]
+    dup[1:, :-1] |= mask[:-1, 1:]
+    mask &= ~dup
     rows, cols = np.nonzero(mask)
     vals = r[rows, cols]
     order = np.argsort(-vals)
     uv = np.stack([cols[order], rows[order]], 1)
-    # Plateaus produce several equal maxima side by side: keep the strongest of each cluster.
-    keep = np.ones(len(uv), bool)
-    for i in range(len(uv)):
-        if keep[i]:
-            close = np.abs(uv[i + 1:] - uv[i]).max(1) <= 1.5
-            keep[i + 1:][close] = False
-    return uv[keep].astype(float), vals[order][keep]
+    return uv.astype(float), vals[order]
 
 
 def estimate_radius(image: np.ndarray, polarity: str = "auto",
@@ -175,8 +177,9 @@ def _crop(image: np.ndarray, roi: tuple[int, int, int, int] | None
 
 
 @njit(cache=True)
-def _disc_model(th, X, Y, F, J):  # pragma: no cover - numba
-    """Blurred elliptical disc on a tilted-plane background; fills F (m,) and J (m, 10)."""
+def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
+    """Blurred elliptical disc on a tilted-plane background; fills F (m,) and, if
+    ``want_j``, J (m, 10)."""
     m = X.shape[0]
     cx, cy, A11, A12, A22, aa, bb, lk, gxp, gyp = th[0], th[1], th[2], th[3], th[4], \
         th[5], th[6], th[7], th[8], th[9]
@@ -206,6 +209,8 @@ def _disc_model(th, X, Y, F, J):  # pragma: no cover - numba
         xs = X[i] / half
         ys = Y[i] / half
         F[i] = bb + aa * S + gxp * xs + gyp * ys
+        if not want_j:
+            continue
         # parameters cx cy A11 A12 A22: dq and (dgx, dgy)
         dq0, dgx0, dgy0 = -2.0 * gx, -A11, -A12
         dq1, dgx1, dgy1 = -2.0 * gy, -A12, -A22
@@ -280,15 +285,14 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
                     or abs(trial[0]) > half or abs(trial[1]) > half):
                 ok = False
             if ok:
-                _disc_model(trial, X, Y, F2, J2)
+                _disc_model(trial, X, Y, F2, J2, False)
                 cost2 = 0.0
                 for i in range(m):
                     r2 = z[i] - F2[i]
                     cost2 += W[i] * r2 * r2
                 if cost2 < cost:
                     th = trial
-                    F[:] = F2
-                    J[:, :] = J2
+                    _disc_model(th, X, Y, F, J, True)
                     res = z - F
                     lam *= 0.3
                     if lam < 1e-7:
@@ -362,7 +366,7 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     if n == 0:
         return Detections.empty()
     # Small patches: neighbouring pins (a few radii away) must stay outside.
-    half = int(np.ceil(1.8 * radius_px + 2))
+    half = int(round(1.8 * radius_px + 2))
     h, w = image.shape
     if h < 2 * half + 1 or w < 2 * half + 1:
         return Detections.empty()

@@ -19,7 +19,6 @@ IDs are the pins' order along the edge in the first frame (see :meth:`PinTracker
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from dataclasses import dataclass, field
 from typing import Iterable
 
@@ -345,6 +344,7 @@ class PinTracker:
                     flags[r_] |= AMBIGUOUS
             # The model fit, only for the chosen seeds (what keeps tracking fast).
             if len(rows):
+                # warm start from each pin's previous fit: fewer iterations suffice
                 det = fit_pins(image, seeds[cols], self.radius, self.polarity,
                                self.cfg_det.model, self.cfg_det.iterations,
                                self.cfg_det.model_sigma_px, init_shape=self.shape[rows])
@@ -361,11 +361,15 @@ class PinTracker:
                     M = (np.abs(rows[:, None] - rows[None, :]) <= 3) & good[None, :]
                     np.fill_diagonal(M, False)
                     enough = M.sum(1) >= 2
-                    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-                        warnings.simplefilter("ignore", RuntimeWarning)
-                        r_med = np.nanmedian(np.where(M, det.radius[None, :], np.nan), 1)
-                        a_med = np.nanmedian(np.where(M, np.abs(det.amplitude)[None, :],
-                                                      np.nan), 1)
+                    # median of each pin's accepted neighbours (at most 6: sort, pick)
+                    cnt = M.sum(1)
+                    lo, hi = np.maximum(cnt - 1, 0) // 2, cnt // 2
+                    ar = np.arange(len(rows))
+                    Vr = np.sort(np.where(M, det.radius[None, :], np.inf), 1)
+                    Va = np.sort(np.where(M, np.abs(det.amplitude)[None, :], np.inf), 1)
+                    with np.errstate(invalid="ignore"):
+                        r_med = 0.5 * (Vr[ar, lo] + Vr[ar, hi])
+                        a_med = 0.5 * (Va[ar, lo] + Va[ar, hi])
                         rq = det.radius / r_med
                         aq = np.abs(det.amplitude) / a_med
                     alike = (rq > 0.5) & (rq < 2.0) & (aq > 0.5) & (aq < 2.0)
