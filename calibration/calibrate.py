@@ -37,7 +37,7 @@ from calibration.camera import Camera, rodrigues, rotation_to_rvec
 from softscope.errors import ComputationError, InputError
 
 __all__ = ["ViewRejection", "MonoCalibration", "StereoCalibration", "calibrate_mono",
-           "calibrate_stereo", "robust_outliers"]
+           "calibrate_stereo", "calibrate_stereo_opencv", "robust_outliers"]
 
 
 @dataclass(frozen=True)
@@ -104,6 +104,7 @@ class StereoCalibration:
     rejected: tuple[ViewRejection, ...] = ()
     opencv_stereo_rms: float = float("nan")
     model: str = "brown"
+    corners_dropped: int = 0
 
     @property
     def R(self) -> np.ndarray:
@@ -141,6 +142,7 @@ class StereoCalibration:
             "relative_rotation_deg": float(np.degrees(np.linalg.norm(rotation_to_rvec(self.R)))),
             "views_used": self.n_views,
             "shared_views_used": self.n_shared_views,
+            "corners_dropped": self.corners_dropped,
             "rejected": [r.to_dict() for r in self.rejected],
             "per_view": list(self.per_view),
             "intrinsics": {c.name: {"fx": float(c.K[0, 0]), "fy": float(c.K[1, 1]),
@@ -468,6 +470,41 @@ class _Problem:
                 break
         return x
 
+    def solve_robust(self, x0: np.ndarray, n_sigma: float = 5.0, rounds: int = 3
+                     ) -> np.ndarray:
+        """Solve, then drop single corners whose error is beyond ``n_sigma`` (a robust sigma
+        from the median error norm: a corner the detector got wrong) and solve again."""
+        x = self.solve(x0)
+        self.n_dropped = 0
+        for _ in range(rounds):
+            e = np.linalg.norm(self.residuals(x).reshape(-1, 2), axis=1)
+            sigma = float(np.median(e)) / 1.1774  # median of a 2D Gaussian's norm = 1.1774 s
+            bad = e > n_sigma * sigma
+            # a view with many bad corners is a bad view, for the per-view rule to judge
+            k = 0
+            for _c, _v, d in self.obs:
+                if bad[k:k + len(d)].mean() > 0.2:
+                    bad[k:k + len(d)] = False
+                k += len(d)
+            if not bad.any():
+                break
+            self._drop(bad)
+            x = self.solve(x)
+        return x
+
+    def _drop(self, bad: np.ndarray) -> None:
+        keep = ~bad
+        new_obs, k = [], 0
+        for c, v, d in self.obs:
+            m = keep[k:k + len(d)]
+            k += len(d)
+            new_obs.append((c, v, Detection(ids=d.ids[m], corners=d.corners[m],
+                                            image_size=d.image_size)))
+        self.obs = new_obs
+        self.cam, self.view = self.cam[keep], self.view[keep]
+        self.obj, self.uv = self.obj[keep], self.uv[keep]
+        self.n_dropped = getattr(self, "n_dropped", 0) + int(bad.sum())
+
     def per_obs_rms(self, x: np.ndarray) -> list[float]:
         r = self.residuals(x).reshape(-1, 2)
         out, k = [], 0
@@ -511,7 +548,7 @@ def calibrate_mono(detections: Sequence[Detection | None], board: BoardSpec,
         _, K, dist, rvecs, tvecs = _opencv_mono(dets, board, size, rational)
         prob = _Problem(board, [(0, k, d) for k, d in enumerate(dets)], 1, len(dets),
                         _dist_len(rational))
-        x = prob.solve(prob.pack([K], [dist], [], list(zip(rvecs, tvecs))))
+        x = prob.solve_robust(prob.pack([K], [dist], [], list(zip(rvecs, tvecs))))
         per_view = prob.per_obs_rms(x)
         out = robust_outliers(per_view, outlier_factor)
         if not out.any():
@@ -616,7 +653,8 @@ def calibrate_stereo(left: Sequence[Detection | None], right: Sequence[Detection
         obs += [(1, vindex[v], right[v]) for v in views if v in used[1]]
         prob = _Problem(board, obs, 2, len(views), _dist_len(rational))
         x0 = prob.pack([cl.K, cr.K], [cl.dist, cr.dist], [(rotation_to_rvec(R0), T0)], poses)
-        x = prob.solve(x0)
+        x = prob.solve_robust(x0)
+        obs = prob.obs  # without the corners the robust step dropped
         per = prob.per_obs_rms(x)
         bad = robust_outliers(per, outlier_factor)
         if not bad.any():
@@ -667,7 +705,8 @@ def calibrate_stereo(left: Sequence[Detection | None], right: Sequence[Detection
                              n_views=len(views), n_shared_views=len(both),
                              per_view=tuple(per_view[v] for v in sorted(per_view)),
                              rejected=tuple(sorted(rejected, key=lambda q: (q.view, q.camera))),
-                             opencv_stereo_rms=cv_rms, model="rational" if rational else "brown")
+                             opencv_stereo_rms=cv_rms, model="rational" if rational else "brown",
+                             corners_dropped=int(getattr(prob, "n_dropped", 0)))
 
 
 def _pad(d: np.ndarray) -> np.ndarray:
@@ -707,3 +746,55 @@ def _finish_plain(cl: Camera, cr: Camera, cv_rms: float, mono: list[MonoCalibrat
                              n_shared_views=n_shared, rejected=tuple(rejected),
                              opencv_stereo_rms=cv_rms, model="rational" if rational else "brown")
 
+
+
+# ---------------------------------------------------------------------- the plain baseline
+def calibrate_stereo_opencv(left: Sequence[Detection | None], right: Sequence[Detection | None],
+                            board: BoardSpec, size: tuple[int, int] | None = None,
+                            names: tuple[str, str] = ("left", "right")) -> StereoCalibration:
+    """Plain OpenCV, for comparison: calibrateCamera per camera and stereoCalibrate, both with
+    default flags (stereoCalibrate's default fixes the intrinsics), on the views both cameras
+    saw, no rejection. Feed it the detector's own corners (``detect_board(refine="none")``)
+    for the all-OpenCV recipe."""
+    import cv2
+
+    sl = _image_size(left, size)
+    sr = _image_size(right, size)
+    P = board.object_points().astype(np.float32)
+    objs, il, ir, ol, orr, pl, pr = [], [], [], [], [], [], []
+    for a, b in zip(left, right):
+        if a is not None and len(a) >= 6:
+            ol.append(P[a.ids].reshape(-1, 1, 3))
+            pl.append(a.corners.astype(np.float32).reshape(-1, 1, 2))
+        if b is not None and len(b) >= 6:
+            orr.append(P[b.ids].reshape(-1, 1, 3))
+            pr.append(b.corners.astype(np.float32).reshape(-1, 1, 2))
+        if a is None or b is None:
+            continue
+        ids = np.intersect1d(a.ids, b.ids)
+        if len(ids) < 6:
+            continue
+        objs.append(P[ids].reshape(-1, 1, 3))
+        il.append(_subset(a, ids).astype(np.float32).reshape(-1, 1, 2))
+        ir.append(_subset(b, ids).astype(np.float32).reshape(-1, 1, 2))
+    if not objs:
+        raise InputError("no shared views")
+
+    def mono(o: list, p: list, sz: tuple[int, int]) -> tuple[float, np.ndarray, np.ndarray]:
+        flags = 0
+        K0 = None
+        if board.type == "charuco":  # partial views need an initial guess
+            K0 = cv2.initCameraMatrix2D(o, p, sz, 0)
+            flags = cv2.CALIB_USE_INTRINSIC_GUESS
+        rms, K, d, _, _ = cv2.calibrateCamera(o, p, sz, K0, None, flags=flags)
+        return float(rms), K, d
+
+    rl, Kl, dl = mono(ol, pl, sl)
+    rr, Kr, dr = mono(orr, pr, sr)
+    ret = cv2.stereoCalibrate(objs, il, ir, Kl, dl, Kr, dr, sl)
+    rms, R, T = float(ret[0]), ret[5], ret[6].ravel()
+    lc = Camera(K=Kl, dist=_pad(dl.ravel()), size=sl, name=names[0])
+    rc = Camera(K=Kr, dist=_pad(dr.ravel()), R=R, t=T, size=sr, name=names[1])
+    return StereoCalibration(left=lc, right=rc, rms_left=rl, rms_right=rr, stereo_rms=rms,
+                             mono_rms=(rl, rr), n_views=len(objs), n_shared_views=len(objs),
+                             opencv_stereo_rms=rms, model="brown (plain OpenCV)")

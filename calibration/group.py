@@ -395,8 +395,8 @@ def _read_fs(path: Path) -> dict[str, Any]:
         raise InputError(f"{path}: no such file")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error:
-        raise InputError(f"{path}: not an OpenCV YAML/XML file") from None
+    except (cv2.error, SystemError):  # OpenCV's parser raises on malformed files
+        raise InputError(f"{path}: not an OpenCV YAML/XML file (cannot parse it)") from None
     if not fs.isOpened():
         raise InputError(f"{path}: not an OpenCV YAML/XML file")
     out: dict[str, Any] = {}

@@ -239,6 +239,21 @@ def _affine_fit(s: int) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.pinv(A), A
 
 
+def _rook_lattice(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` sub-pixel offsets in [-0.5, 0.5)^2: a rank-1 lattice with every x and every y
+    distinct (so an axis-aligned edge is resolved to 1/n px, not 1/sqrt(n) as on a square
+    grid) and point-symmetric about the pixel centre (so it shifts no edge)."""
+    p = int(round(n / 1.6180339887))
+    p += (p % 2 == 0)  # odd: coprime with a power of two; symmetric with q = (p - 1) / 2
+    while np.gcd(p, n) != 1:
+        p += 2
+    q = ((p - 1) // 2) % n
+    k = np.arange(n)
+    x = (k + 0.5) / n - 0.5
+    y = ((k * p + q) % n + 0.5) / n - 0.5
+    return x, y
+
+
 def render_board_view(cam: Camera, board: BoardSpec, R: np.ndarray, t: np.ndarray, *,
                       supersample: int = 3, edge_supersample: int = 8, black: float = 25.0,
                       white: float = 230.0, background: float = 0.45, blur_sigma: float = 0.0,
@@ -249,7 +264,7 @@ def render_board_view(cam: Camera, board: BoardSpec, R: np.ndarray, t: np.ndarra
 
     Every pixel is the mean of ``supersample x supersample`` exact rays (the true lens model);
     pixels on or next to an edge (where those rays disagree) are then integrated again with
-    ``edge_supersample x edge_supersample`` rays, taken from the affine fit of the pixel's
+    ``edge_supersample ** 2`` rays on a rank-1 lattice, taken from the affine fit of the pixel's
     exact rays (the lens model is smooth: the fit is exact to ~1e-5 px inside a pixel). That
     puts rendered corners within ~0.01 px of their projections.
     ``background`` is the brightness (0..1 between ``black`` and ``white``) beyond the
@@ -273,14 +288,20 @@ def render_board_view(cam: Camera, board: BoardSpec, R: np.ndarray, t: np.ndarra
     if edge_supersample > supersample:
         import cv2
 
+        # an edge can slip between the sub-samples of two neighbouring pixels, leaving each
+        # uniform but different: flag brightness steps between neighbours too
+        step_x = img[:, 1:] != img[:, :-1]
+        step_y = img[1:, :] != img[:-1, :]
+        edge[:, 1:] |= step_x
+        edge[:, :-1] |= step_x
+        edge[1:, :] |= step_y
+        edge[:-1, :] |= step_y
         edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
         rows, cols = np.nonzero(edge)
         pinv, _ = _affine_fit(supersample)
-        S = int(edge_supersample)
-        off = (np.arange(S) + 0.5) / S - 0.5
-        oy, ox = np.meshgrid(off, off, indexing="ij")
-        fine = np.stack([np.ones(S * S), ox.ravel(), oy.ravel()], axis=1)  # (S*S, 3)
-        chunk = max(1, 2_000_000 // (S * S))
+        ox, oy = _rook_lattice(int(edge_supersample) ** 2)
+        fine = np.stack([np.ones(ox.size), ox, oy], axis=1)  # (N, 3)
+        chunk = max(1, 2_000_000 // ox.size)
         for k in range(0, rows.size, chunk):
             r, c = rows[k:k + chunk], cols[k:k + chunk]
             coef = np.matmul(pinv, xn[r, c])   # (n, 3, 2): ray, d ray/du, d ray/dv
