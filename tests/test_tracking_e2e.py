@@ -61,6 +61,10 @@ def test_occluded_pin_is_empty_then_resumes_with_its_id(run):
     assert back.any()
     f = after + int(np.argmax(back))
     assert np.linalg.norm(res.X[f, OCC_PIN] - seq.truth[f, OCC_PIN]) < 0.3
+    # the per-frame quality record tells the same story, in both cameras
+    for q in (res.quality["left"], res.quality["right"]):
+        assert np.all(q["n_missed"][hidden] >= 1) and np.all(q["n_tracked"][hidden] <= 18)
+        assert q["n_missed"][0] == 0
     # and everything else was seen in every frame
     others = np.delete(np.arange(res.X.shape[1]), OCC_PIN)
     assert np.isfinite(res.X[:, others]).mean() > 0.99

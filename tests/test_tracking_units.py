@@ -107,13 +107,25 @@ def test_registration_keeps_frame0_sag_and_fixes_the_roll_where_kabsch_cannot():
     naive = register_kabsch(Y[0], X)
     flat = naive.apply(Y)
     assert np.sqrt(np.mean(np.sum((flat[0] - Z[0]) ** 2, -1))) > 0.5
-    # ... and cannot see the roll: rotating the collinear row about itself changes nothing.
-    Rk, tk = kabsch(Y[0], X)
-    axis = (X[-1] - X[0]) / np.linalg.norm(X[-1] - X[0])
-    Rroll = rodrigues(axis * 0.4)
-    c = X.mean(0)
-    Xroll = (X - c) @ Rroll.T + c
-    assert np.allclose(Xroll, X, atol=1e-9)  # the pins do not see a roll about their line
+    # ... and cannot see the roll: a sequence rolled about the (collinear) pin row has the
+    # same frame 0, so Kabsch registers both the same way and is wrong for one of them,
+    # while the actuator's direction of motion tells them apart.
+    X0, Z0, Y0s, cams0 = _sequence(sag=0.0, R=R, t=t, noise=0.003)
+    a, b = Y0s[0, 0], Y0s[0, -1]
+    axis = (b - a) / np.linalg.norm(b - a)
+    Rr = rodrigues(axis * 0.3)
+    Yroll = (Y0s - a) @ Rr.T + a
+    Yroll[0] = Y0s[0]                       # the rest frame: identical pins
+    k1, k2 = register_kabsch(Y0s[0], X0), register_kabsch(Yroll[0], X0)
+    assert np.allclose(k1.R, k2.R) and np.allclose(k1.t, k2.t)
+    e1 = np.abs(k1.apply(Y0s) - Z0).max()
+    e2 = np.abs(k2.apply(Yroll) - Z0).max()   # Z0 is the truth of the unrolled sequence
+    assert max(e1, e2) > 1.0                   # wrong by millimetres for one of them
+    r1 = register_clamped(Y0s, _info(X0), cams0)
+    r2 = register_clamped(Yroll, _info(X0), (cams0 - a) @ Rr.T + a)
+    # each is registered by its own actuator motion: rolled and unrolled agree on the shape
+    assert np.abs(r1.apply(Y0s) - Z0).max() < 0.05
+    assert np.abs(r2.apply(Yroll)[1:] - Z0[1:]).max() < 0.05
 
 
 def test_registration_finds_which_end_is_x0_from_the_camera_side():
@@ -246,3 +258,33 @@ def test_unreadable_video_and_mismatched_pairs(tmp_path):
         check_pair(a, c, truncate=True)
     frames = list(a.frames())
     assert len(frames) == 3 and frames[0].shape == (20, 30) and frames[0].dtype == np.float32
+
+
+def test_gross_errors_are_flagged_not_hidden():
+    from tracking.stereo import triangulate_tracks
+    from tracking.track2d import GROSS, Tracks2D
+
+    cams = []
+    for x in (-60.0, 60.0):
+        R, t = look_at(np.array([50 + x, -300.0, 200.0]), np.array([50.0, 0.0, 0.0]))
+        cams.append(Camera(K=np.array([[1400, 0, 640], [0, 1400, 400], [0, 0, 1.0]]),
+                           R=R, t=t))
+    _, Z = _beam(10.0)
+    Zs = np.repeat(Z[None], 4, axis=0)
+    rng = np.random.default_rng(0)
+    tracks = []
+    for cam in cams:
+        uv = cam.project(Zs) + rng.normal(0, 0.02, Zs.shape[:2] + (2,))
+        cov = np.broadcast_to(np.eye(2) * 0.02 ** 2, uv.shape + (2,)).copy()
+        tracks.append(Tracks2D(uv, cov, np.zeros(uv.shape[:2], np.uint8), np.zeros(4), 3.0,
+                               "dark", [], "cam"))
+    tracks[1].uv[2, 7, 1] += 3.0       # a wrong detection in one view
+    tri = triangulate_tracks((cams[0], cams[1]), tracks[0], tracks[1])
+    assert tri.flags[2, 7] & GROSS
+    assert np.isfinite(tri.X[2, 7]).all()          # kept (flagged), not hidden
+    assert np.count_nonzero(tri.flags & GROSS) == 1
+    # the good points triangulate to the truth within their predicted uncertainty
+    err = np.linalg.norm(tri.X - Zs, axis=-1)
+    sig = np.sqrt(np.einsum("fpii->fp", tri.cov))
+    good = (tri.flags & GROSS) == 0
+    assert np.sqrt(np.mean(err[good] ** 2)) < 3 * np.sqrt(np.mean(sig[good] ** 2))

@@ -7,8 +7,9 @@ import argparse
 NAME = "track"
 HELP = "track the pins in two videos and triangulate their 3D trajectories (specimen frame)"
 EXAMPLES = """
-softscope track --experiment exp.toml --calib calib.json --left left.mp4 --right right.mp4 --out run/
-softscope track --experiment exp.toml --calib calib.json --left frames/left --right frames/right --fps 30 --out run/
+softscope track --experiment exp.toml --calib calib.json --left L.mp4 --right R.mp4 --out run/
+softscope track --experiment exp.toml --calib calib.json --left dir/left --right dir/right \\
+    --fps 30 --out run/
 softscope track ... --allow-lost --json      # write the other pins if one is lost for good
 """
 
