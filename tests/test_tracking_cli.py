@@ -64,7 +64,8 @@ def test_lossless_video_end_to_end(dataset, tmp_path):
     assert len(rows) == F * P
     assert float(rows[P]["time_s"]) == pytest.approx(1 / 8.0)
     rms = _rms(tmp_path, truth)
-    assert rms < 0.08, rms          # measured ~0.05 mm (see docs/tracking.md)
+    # measured 0.027 mm (the goal is 0.03 mm; docs/tracking.md), deterministic input
+    assert rms < 0.035, rms
     assert all(r["quality"] == "ok" for r in rows)
     s = json.loads((tmp_path / "tracking_summary.json").read_text())
     assert "clamps" in s["frame_defined_by"] and s["gross_errors"] == 0
@@ -76,9 +77,9 @@ def test_mp4_and_image_folders(dataset, tmp_path):
     ds, truth = dataset
     assert _track(ds, tmp_path / "mp4", "left.mp4", "right.mp4") == 0
     rms_mp4 = _rms(tmp_path / "mp4", truth)
-    assert rms_mp4 < 0.15, rms_mp4
+    assert rms_mp4 < 0.05, rms_mp4     # measured 0.035 mm (lossy compression)
     assert _track(ds, tmp_path / "png", "frames/left", "frames/right") == 0
-    assert _rms(tmp_path / "png", truth) < 0.08
+    assert _rms(tmp_path / "png", truth) < 0.035
 
 
 def test_bad_inputs_give_one_clear_line(dataset, tmp_path, capsys):

@@ -75,10 +75,10 @@ def test_3d_accuracy_against_truth_registration_included(run):
     seq, res = run
     err = np.linalg.norm(res.X - seq.truth, axis=-1)
     rms = float(np.sqrt(np.nanmean(err ** 2)))
-    # Measured ~0.06 mm (supersample 3): the pins' image centres are good to ~0.03 px at
-    # rest, but pins tilted steeply at full lift are fitted to ~0.1 px, and depth is
-    # ~0.7 mm per px here. The 0.03 mm goal is met near rest only (see docs/tracking.md).
-    assert rms < 0.08, rms
+    # Measured 0.049 mm here (the dataset-writer recordings give 0.026-0.028 mm): this
+    # sequence's analytic shape tilts the pins next to the clamps more steeply, and a
+    # steeply tilted pin is fitted to ~0.1 px (depth is ~0.7 mm per px on this rig).
+    assert rms < 0.07, rms
     rest = np.abs(np.asarray(lift_history(24, 25.0))) < 3.0
     assert np.sqrt(np.nanmean(err[rest] ** 2)) < 0.05
     # the reported uncertainty is of the right size (within a factor 3 of the error)
