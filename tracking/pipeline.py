@@ -204,11 +204,23 @@ def track_stereo(left_frames: Iterable[np.ndarray], right_frames: Iterable[np.nd
 def load_cameras(path: str | Path) -> tuple[Camera, Camera]:
     """Read the left and right cameras from a calibration JSON file.
 
-    Accepts calibration's camera-pair file and plain layouts: ``{"cameras": [left, right]}``
-    (list or ``{name: camera}``), ``{"left": {...}, "right": {...}}``, each camera in
-    :meth:`Camera.to_dict` form.
+    Accepts calibration's camera files (softscope JSON ``{"format": "softscope-cameras",
+    "cameras": [left, right]}``, and OpenCV YAML / aniposelib TOML through
+    ``calibration.group.CameraGroup``), a dataset's ``truth.json``, and plain layouts
+    ``{"left": {...}, "right": {...}}``, each camera in :meth:`Camera.to_dict` form.
     """
     path = Path(path)
+    if path.suffix.lower() in (".yml", ".yaml", ".xml", ".toml"):
+        # OpenCV stereo YAML / aniposelib TOML: calibration's camera group reads them.
+        try:
+            from calibration.group import CameraGroup
+        except ImportError:
+            raise InputError(f"{path}: reading {path.suffix} calibrations needs "
+                             "calibration.group") from None
+        cams_g = CameraGroup.load(path).cameras
+        if len(cams_g) < 2:
+            raise InputError(f"{path}: expected two cameras (left, right), found {len(cams_g)}")
+        return cams_g[0], cams_g[1]
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
