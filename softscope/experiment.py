@@ -1,0 +1,550 @@
+"""The experiment file: a validated model of ``experiment.toml``.
+
+The file says what the experimenter knows (units in key names: mm, s, Pa, kg/m^3):
+the specimen's geometry, the pins' material coordinates, the boundary conditions, the
+reported load history at the video frames' times, the video and calibration files, a
+possible inclusion (``[stiff_box]`` or ``[membrane]``), and the ``[[unknowns]]`` to
+identify with their search ranges. ``data_synth.dataset.write_dataset`` writes exactly this
+layout; a hand-written file follows it too. Optional ``[[known]]`` entries fix forward-model
+parameters that are neither defaults nor unknowns (``{ name = "E_b", value = 1e3,
+unit = "Pa" }``).
+
+Loading validates everything with pydantic (v2) models: unknown keys are rejected, and
+every error names the file and the field (``experiment.toml: specimen.length_mm: must be
+> 0, got -50``). TOML is parsed with :mod:`tomllib`; nothing is evaluated or unpickled.
+
+Two bridges to the rest of softscope:
+
+* :meth:`Experiment.to_problem` -> :class:`fem.forward.BeamProblem` (the FE model of the
+  experiment; the same mapping as :func:`data_synth.truth.problem_from_scene`);
+* :meth:`Experiment.space` -> :class:`inversion.Space` from ``[[unknowns]]``.
+
+Example::
+
+    exp = load_experiment("data/experiment.toml")
+    model = fem.forward.ForwardModel(exp.to_problem(mesh=(20, 6, 4)))
+    result = inversion.optimize(model, exp.space(), observations)
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator,
+                      model_validator)
+
+from softscope.errors import InputError
+
+__all__ = ["Experiment", "load_experiment", "parse_experiment", "Unknown", "Known",
+           "default_mesh"]
+
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+
+class ExperimentInfo(_Strict):
+    name: str = ""
+    description: str = ""
+
+
+class Specimen(_Strict):
+    """Box-shaped specimen, mm; ``frame`` is a free-text description of the origin."""
+
+    length_mm: PositiveFloat
+    width_mm: PositiveFloat
+    thickness_mm: PositiveFloat
+    frame: str = ""
+
+
+class Material(_Strict):
+    """Constitutive model of the matrix (and inclusion). ``poisson_ratio`` only when not
+    incompressible."""
+
+    model: Literal["neo-hookean", "neo_hookean", "saint-venant-kirchhoff",
+                   "saint_venant_kirchhoff", "svk"] = "neo-hookean"
+    incompressible: bool = True
+    poisson_ratio: Annotated[float, Field(gt=-1.0, le=0.5)] | None = None
+    density_kg_m3: NonNegFloat | None = None
+
+    @model_validator(mode="after")
+    def _nu(self) -> "Material":
+        if self.incompressible and self.poisson_ratio not in (None, 0.5):
+            raise ValueError("poisson_ratio must be 0.5 (or left out) for an incompressible "
+                             "material")
+        return self
+
+    @property
+    def fem_name(self) -> str:
+        key = self.model.replace("-", "_")
+        return "saint_venant_kirchhoff" if key == "svk" else key
+
+
+class Pins(_Strict):
+    """Pins' material coordinates (P, 3) mm in the specimen frame, optional names."""
+
+    radius_mm: PositiveFloat | None = None
+    material_mm: Annotated[list[tuple[FiniteFloat, FiniteFloat, FiniteFloat]],
+                           Field(min_length=1)]
+    names: list[str] | None = None
+
+    @model_validator(mode="after")
+    def _names(self) -> "Pins":
+        if self.names is not None:
+            if len(self.names) != len(self.material_mm):
+                raise ValueError(f"{len(self.names)} names for {len(self.material_mm)} pins")
+            if len(set(self.names)) != len(self.names):
+                raise ValueError("pin names must be unique")
+        return self
+
+    @property
+    def pin_names(self) -> tuple[str, ...]:
+        return tuple(self.names) if self.names else tuple(
+            f"pin{i}" for i in range(len(self.material_mm)))
+
+
+class Clamp(_Strict):
+    """A clamp over x in [x_min_mm, x_max_mm] (an end face when the interval is empty);
+    ``motion = "lift"``: the clamp rises by the load history (a lifted end)."""
+
+    type: Literal["clamp"]
+    x_min_mm: NonNegFloat
+    x_max_mm: NonNegFloat
+    motion: Literal["fixed", "lift"] = "fixed"
+    holds: str = ""
+
+    @model_validator(mode="after")
+    def _range(self) -> "Clamp":
+        if self.x_max_mm < self.x_min_mm:
+            raise ValueError(f"x_max_mm ({self.x_max_mm}) < x_min_mm ({self.x_min_mm})")
+        return self
+
+
+class Pusher(_Strict):
+    """A pusher of width ``width_x_mm`` centred at ``center_x_mm`` on the ``face``."""
+
+    type: Literal["pusher"]
+    center_x_mm: NonNegFloat
+    width_x_mm: PositiveFloat
+    face: Literal["bottom", "top"] = "bottom"
+    motion: Literal["lift"] = "lift"
+
+
+BoundaryCondition = Annotated[Union[Clamp, Pusher], Field(discriminator="type")]
+
+
+class Load(_Strict):
+    """The reported lift history: ``lift_mm`` at ``times_s`` (the video frames' times)."""
+
+    quantity: str = ""
+    amplitude_mm: FiniteFloat | None = None
+    rest_before_s: NonNegFloat | None = None
+    ramp_up_s: NonNegFloat | None = None
+    hold_s: NonNegFloat | None = None
+    ramp_down_s: NonNegFloat | None = None
+    rest_after_s: NonNegFloat | None = None
+    shape: str = ""
+    times_s: Annotated[list[FiniteFloat], Field(min_length=2)]
+    lift_mm: Annotated[list[FiniteFloat], Field(min_length=2)]
+
+    @model_validator(mode="after")
+    def _history(self) -> "Load":
+        if len(self.times_s) != len(self.lift_mm):
+            raise ValueError(f"times_s has {len(self.times_s)} values, lift_mm "
+                             f"{len(self.lift_mm)}: they must pair up")
+        d = np.diff(self.times_s)
+        if np.any(d <= 0):
+            i = int(np.flatnonzero(d <= 0)[0])
+            raise ValueError(f"times_s must be strictly increasing (index {i + 1}: "
+                             f"{self.times_s[i + 1]} after {self.times_s[i]})")
+        return self
+
+
+class Video(_Strict):
+    fps: PositiveFloat | None = None
+    n_frames: Annotated[int, Field(ge=1)] | None = None
+    left: str | None = None
+    right: str | None = None
+    left_mp4: str | None = None
+    right_mp4: str | None = None
+    left_frames: str | None = None
+    right_frames: str | None = None
+
+
+class Board(_Strict):
+    type: Literal["charuco", "chessboard"] = "charuco"
+    squares_x: Annotated[int, Field(ge=2)]
+    squares_y: Annotated[int, Field(ge=2)]
+    square_mm: PositiveFloat
+    marker_mm: NonNegFloat | None = None
+    dictionary: str | None = None
+    legacy: bool = False
+
+
+class Calibration(_Strict):
+    left_dir: str | None = None
+    right_dir: str | None = None
+    n_views: Annotated[int, Field(ge=0)] | None = None
+    board: Board | None = None
+
+
+class Membrane(_Strict):
+    """A thin stiff layer spanning the width, on the bottom face, centred at x."""
+
+    length_mm: PositiveFloat
+    width_mm: PositiveFloat
+    thickness_mm: PositiveFloat
+    center_x_mm: FiniteFloat
+    face: Literal["bottom"] = "bottom"
+
+
+class StiffBox(_Strict):
+    """A full-section inclusion over x in [x_min_mm, x_max_mm]."""
+
+    x_min_mm: FiniteFloat
+    x_max_mm: FiniteFloat
+
+    @model_validator(mode="after")
+    def _range(self) -> "StiffBox":
+        if not self.x_max_mm > self.x_min_mm:
+            raise ValueError(f"x_max_mm ({self.x_max_mm}) must be > x_min_mm "
+                             f"({self.x_min_mm})")
+        return self
+
+
+def _param_unit(name: str) -> str:
+    from fem.forward import ALIASES, PARAMETERS
+
+    return PARAMETERS[ALIASES.get(name, name)]
+
+
+def _check_param_name(name: str) -> str:
+    from fem.forward import ALIASES, PARAMETERS
+
+    if ALIASES.get(name, name) not in PARAMETERS:
+        raise ValueError(f"{name!r} is not a forward-model parameter; known: "
+                         f"{', '.join(list(PARAMETERS) + list(ALIASES))}")
+    return name
+
+
+def _check_unit(name: str, unit: str) -> str:
+    want = _param_unit(name)
+    if unit and unit != want:
+        raise ValueError(f"unit of {name} must be {want or 'empty (dimensionless)'!r}, "
+                         f"got {unit!r}")
+    return unit
+
+
+class Unknown(_Strict):
+    """A parameter to identify, searched on [low, high] (``scale = "log"``: in log10)."""
+
+    name: str
+    unit: str = ""
+    low: FiniteFloat
+    high: FiniteFloat
+    scale: Literal["linear", "log"] = "linear"
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        return _check_param_name(v)
+
+    @model_validator(mode="after")
+    def _bounds(self) -> "Unknown":
+        _check_unit(self.name, self.unit)
+        if not self.low < self.high:
+            raise ValueError(f"low ({self.low:g}) must be < high ({self.high:g})")
+        if self.scale == "log" and self.low <= 0:
+            raise ValueError(f"a log-scale range needs low > 0, got {self.low:g}")
+        return self
+
+    @property
+    def canonical(self) -> str:
+        from fem.forward import ALIASES
+
+        return ALIASES.get(self.name, self.name)
+
+
+class Known(_Strict):
+    """A forward-model parameter with a known value (physical units)."""
+
+    name: str
+    value: FiniteFloat
+    unit: str = ""
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        return _check_param_name(v)
+
+    @model_validator(mode="after")
+    def _unit(self) -> "Known":
+        _check_unit(self.name, self.unit)
+        return self
+
+
+def default_mesh(length_mm: float, width_mm: float, thickness_mm: float
+                 ) -> tuple[int, int, int]:
+    """The inversion's default hex mesh: cells of about 2.5 mm along x, 4.2 mm along y
+    and 4 through a thickness of a few mm (20 x 6 x 4 for the 50 x 25 x 3 mm paper beam)."""
+    return (max(4, math.ceil(length_mm / 2.5 - 1e-9)), max(2, math.ceil(width_mm / 4.2)),
+            max(2, min(8, math.ceil(4 * thickness_mm / 3 - 1e-9))))
+
+
+class Experiment(_Strict):
+    """The experiment file (see the module docstring)."""
+
+    experiment: ExperimentInfo = Field(default_factory=ExperimentInfo)
+    specimen: Specimen
+    material: Material = Field(default_factory=Material)
+    pins: Pins
+    boundary_conditions: Annotated[list[BoundaryCondition], Field(min_length=1)]
+    load: Load
+    video: Video = Field(default_factory=Video)
+    calibration: Calibration = Field(default_factory=Calibration)
+    membrane: Membrane | None = None
+    stiff_box: StiffBox | None = None
+    unknowns: Annotated[list[Unknown], Field(min_length=1)]
+    known: list[Known] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Experiment":
+        L, W, H = self.specimen.length_mm, self.specimen.width_mm, self.specimen.thickness_mm
+        X = np.asarray(self.pins.material_mm, float)
+        out = np.flatnonzero(np.any((X < -1e-9) | (X > np.array([L, W, H]) + 1e-9), axis=1))
+        if out.size:
+            i = int(out[0])
+            raise ValueError(f"pins.material_mm[{i}] = {list(X[i])} lies outside the "
+                             f"specimen box [0, {L}] x [0, {W}] x [0, {H}] mm")
+        for i, bc in enumerate(self.boundary_conditions):
+            hi = bc.x_max_mm if isinstance(bc, Clamp) else bc.center_x_mm + bc.width_x_mm / 2
+            lo = bc.x_min_mm if isinstance(bc, Clamp) else bc.center_x_mm - bc.width_x_mm / 2
+            if lo < -1e-9 or hi > L + 1e-9:
+                raise ValueError(f"boundary_conditions[{i}] spans x in [{lo}, {hi}] mm, "
+                                 f"outside the specimen [0, {L}] mm")
+        if not any(isinstance(b, Pusher) or b.motion == "lift"
+                   for b in self.boundary_conditions):
+            raise ValueError("boundary_conditions: nothing lifts the specimen (no pusher and "
+                             "no clamp with motion = \"lift\")")
+        if self.membrane is not None and self.stiff_box is not None:
+            raise ValueError("give either [membrane] or [stiff_box], not both")
+        if self.membrane is not None and abs(self.membrane.width_mm - W) > 1e-9:
+            raise ValueError(f"membrane.width_mm ({self.membrane.width_mm}) must equal "
+                             f"specimen.width_mm ({W}): only full-width membranes are modelled")
+        names = [u.canonical for u in self.unknowns]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"unknowns: {', '.join(sorted(dup))} listed more than once")
+        from fem.forward import ALIASES
+
+        kn = [ALIASES.get(k.name, k.name) for k in self.known]
+        both = sorted(set(kn) & set(names))
+        if both:
+            raise ValueError(f"known and unknowns both list {', '.join(both)}")
+        inclusion_params = {"E_a", "C_x", "W_x", "C_z", "W_z"}
+        has_inclusion = self.membrane is not None or self.stiff_box is not None
+        if not has_inclusion:
+            used = sorted(inclusion_params & set(names + kn))
+            if used and not {"E_a", "C_x", "W_x"} <= set(names + kn):
+                raise ValueError(f"{', '.join(used)} describe an inclusion, but the file has "
+                                 "no [stiff_box] or [membrane]: give one, or make E_a, C and W "
+                                 "all unknown or known")
+        elif "E_a" not in set(names + kn):
+            raise ValueError("the inclusion's modulus E_a is neither an unknown nor known: add "
+                             "it to [[unknowns]] or [[known]]")
+        if "E_b" not in set(names + kn):
+            raise ValueError("the matrix modulus E_b is neither an unknown nor known: add it "
+                             "to [[unknowns]] or [[known]]")
+        return self
+
+    # ------------------------------------------------------------------ views
+    @property
+    def frame_times(self) -> np.ndarray:
+        """(F,) s: the video frames' times (the load history's times)."""
+        return np.asarray(self.load.times_s, float)
+
+    @property
+    def pins_X(self) -> np.ndarray:
+        """(P, 3) mm: the pins' material coordinates."""
+        return np.asarray(self.pins.material_mm, float).reshape(-1, 3)
+
+    @property
+    def unknown_names(self) -> tuple[str, ...]:
+        return tuple(u.name for u in self.unknowns)
+
+    def supports(self) -> tuple[tuple[Any, ...], int]:
+        """The FE supports (:class:`fem.forward.Support`) and the index of the lifted one
+        (the load cell's, when there is one)."""
+        from fem.forward import Support
+
+        L = self.specimen.length_mm
+        sup, lifted = [], None
+        for bc in self.boundary_conditions:
+            if isinstance(bc, Clamp):
+                end = bc.x_max_mm - bc.x_min_mm <= 1e-9
+                x0 = (0.0 if bc.x_min_mm < L / 2 else L) if end else bc.x_min_mm
+                x1 = x0 if end else bc.x_max_mm
+                faces = "end" if end else "all"
+                if bc.motion == "lift":
+                    lifted = len(sup)
+                    sup.append(Support("lift", x0, x1, faces, hold_xy=True))
+                else:
+                    sup.append(Support("clamp", x0, x1, faces))
+        for bc in self.boundary_conditions:
+            if isinstance(bc, Pusher):
+                lifted = len(sup)
+                sup.append(Support("lift", bc.center_x_mm - bc.width_x_mm / 2,
+                                   bc.center_x_mm + bc.width_x_mm / 2, bc.face))
+        assert lifted is not None  # the validator demands something that lifts
+        return tuple(sup), lifted
+
+    def inclusion(self) -> tuple[str | None, dict[str, float], list[float]]:
+        """Inclusion kind (``"box"`` or None), its geometry parameters (mm) and z planes."""
+        if self.membrane is not None:
+            m = self.membrane
+            t = m.thickness_mm
+            return "box", {"C_x": m.center_x_mm, "W_x": m.length_mm / 2, "C_z": t / 2,
+                           "W_z": t / 2}, [t]
+        if self.stiff_box is not None:
+            b = self.stiff_box
+            return "box", {"C_x": 0.5 * (b.x_min_mm + b.x_max_mm),
+                           "W_x": 0.5 * (b.x_max_mm - b.x_min_mm)}, []
+        from fem.forward import ALIASES
+
+        names = {u.canonical for u in self.unknowns} | {ALIASES.get(k.name, k.name)
+                                                         for k in self.known}
+        return ("box", {}, []) if "E_a" in names else (None, {}, [])
+
+    def to_problem(self, mesh: tuple[int, int, int] | None = None, levels: int = 32,
+                   defaults: dict[str, float] | None = None):
+        """The FE problem of the experiment.
+
+        Parameters
+        ----------
+        mesh : (nx, ny, nz) hex cells, default :func:`default_mesh`.
+        levels : lift levels solved (rate-independent models interpolate between them).
+        defaults : extra parameter values (override ``[[known]]``, the inclusion geometry,
+            the unknowns' starting values, nu from the material).
+
+        Returns
+        -------
+        fem.forward.BeamProblem
+            Pins in the file's order, frames at ``load.times_s``, the force from the
+            lifted support (the load cell's position).
+        """
+        from fem.forward import BeamProblem
+
+        s = self.specimen
+        sup, lifted = self.supports()
+        kind, inc, zb = self.inclusion()
+        d: dict[str, float] = {}
+        # an unknown's geometric mean (log) or midpoint is only a placeholder default: the
+        # inversion always passes it
+        for u in self.unknowns:
+            d[u.canonical] = (math.sqrt(u.low * u.high) if u.scale == "log"
+                              else 0.5 * (u.low + u.high))
+        d.update(inc)
+        for k in self.known:
+            from fem.forward import ALIASES
+            d[ALIASES.get(k.name, k.name)] = k.value
+        if not self.material.incompressible:
+            d.setdefault("nu", self.material.poisson_ratio if self.material.poisson_ratio
+                         is not None else 0.45)
+        elif self.material.fem_name == "saint_venant_kirchhoff":
+            d.setdefault("nu", 0.45)  # SVK cannot be incompressible; fem's default
+        d.update(defaults or {})
+        m = tuple(int(v) for v in (mesh or default_mesh(s.length_mm, s.width_mm,
+                                                        s.thickness_mm)))
+        if len(m) != 3 or min(m) < 1:
+            raise InputError(f"mesh must be three positive cell counts, got {mesh}")
+        t = self.frame_times
+        return BeamProblem(
+            length=s.length_mm, width=s.width_mm, thickness=s.thickness_mm, mesh=m,
+            supports=sup, lift_times=tuple(map(float, t)),
+            lift_mm=tuple(map(float, self.load.lift_mm)), frame_times=tuple(map(float, t)),
+            pins=tuple(tuple(map(float, p)) for p in self.pins_X),
+            material=self.material.fem_name, inclusion=kind, force_from=lifted, defaults=d,
+            z_breaks=tuple(zb), levels=levels)
+
+    def space(self):
+        """:class:`inversion.Space` of the ``[[unknowns]]`` (names as written in the file)."""
+        from inversion import Real, Space
+
+        return Space([Real(u.name, u.low, u.high, log=u.scale == "log",
+                           unit=u.unit or _param_unit(u.name)) for u in self.unknowns])
+
+
+def _loc(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("clamp", "pusher") and out.endswith("]"):
+            continue  # the discriminated union's tag: not a field of the file
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def _message(err: dict[str, Any]) -> str:
+    where = _loc(tuple(err.get("loc", ())))
+    kind = err.get("type", "")
+    msg = err.get("msg", "")
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    if kind == "extra_forbidden":
+        return f"{where}: unknown key (not part of the experiment file; check its spelling)"
+    if kind == "missing":
+        return f"{where}: missing (required)"
+    inp = err.get("input")
+    shown = "" if kind.startswith("model") or isinstance(inp, (dict, list)) else \
+        f", got {inp!r}"
+    text = f"{msg[0].lower() + msg[1:] if msg else kind}{shown}"
+    return f"{where}: {text}" if where else text
+
+
+def parse_experiment(doc: dict[str, Any], source: str = "<experiment>") -> Experiment:
+    """Validate a parsed experiment document; :class:`InputError` names ``source`` and the
+    field(s) at fault."""
+    if not isinstance(doc, dict):
+        raise InputError(f"{source}: the experiment file must be a TOML table")
+    try:
+        return Experiment.model_validate(doc)
+    except ValidationError as exc:
+        errs = exc.errors(include_url=False)
+        lines = [_message(e) for e in errs[:5]]
+        more = f" (and {len(errs) - 5} more)" if len(errs) > 5 else ""
+        raise InputError(f"{source}: " + "; ".join(lines) + more) from None
+
+
+def load_experiment(path: str | Path) -> Experiment:
+    """Read and validate an experiment file (TOML).
+
+    Raises
+    ------
+    InputError
+        The file is missing, not TOML, or a field is missing, mistyped, out of range or
+        unknown (the message names the file and the field).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path}: experiment file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected an experiment TOML file") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a text file: {exc}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not a valid TOML file: {exc}") from None
+    return parse_experiment(doc, str(path))
