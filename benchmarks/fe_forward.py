@@ -72,15 +72,13 @@ def run_felupe():
     return dt, u[nodes]
 
 
-def scaling(levels=((20, 6, 4), (40, 12, 8), (60, 18, 12), (80, 24, 16))):
+def scaling(levels=((20, 6, 4), (40, 6, 4), (40, 12, 8), (60, 18, 12), (80, 24, 16))):
     """Time of one Newton iteration (assembly + factor/solve) against the DOF count."""
     rows = []
     for nx, ny, nz in levels:
         m = softscope_case(nx, ny, nz)
         pat = m._pattern(m._constrained(False))
-        rng = np.random.default_rng(0)
-        u = np.zeros(pat.ndof)
-        u[pat.free] = 1e-3 * rng.standard_normal(len(pat.free))
+        u = np.zeros(pat.ndof)  # the reference state: a positive definite tangent
         m._evaluate(u, pat, None, 0.0)  # JIT warm-up
         t = time.process_time()
         r, data, *_ = m._evaluate(u, pat, None, 0.0)
@@ -93,6 +91,15 @@ def scaling(levels=((20, 6, 4), (40, 12, 8), (60, 18, 12), (80, 24, 16))):
         solver.solve(data, -r[pat.free])
         t_solve = time.process_time() - t
         rows.append((3 * m.mesh.n_nodes, len(pat.free), t_asm, t_solve, t_first, solver.backend))
+        for backend in ("banded", "pardiso"):  # both, where the band is narrow enough
+            if backend == solver.backend or (backend == "banded" and len(pat.free) > 20000):
+                continue
+            alt = type(solver)(pat.indptr, pat.indices, backend)
+            alt.solve(data, -r[pat.free])
+            t = time.process_time()
+            alt.solve(data, -r[pat.free])
+            rows.append((3 * m.mesh.n_nodes, len(pat.free), t_asm, time.process_time() - t,
+                         float("nan"), alt.backend))
     return rows
 
 

@@ -79,7 +79,7 @@ def inclusion_from_scene(scene: Scene) -> tuple[str | None, dict[str, float], li
 
 
 def problem_from_scene(scene: Scene, mesh: tuple[int, int, int] | None = None,
-                       levels: int = 32) -> BeamProblem:
+                       levels: int = 24) -> BeamProblem:
     """The FE problem of a scene (no effects: those enter as parameters, see
     :func:`effect_parameters`)."""
     g = scene.geometry

@@ -201,7 +201,7 @@ class BandedCholesky:
 
 
 #: above this many flops per banded factorization, a sparse direct solver is preferred
-BANDED_FLOPS_LIMIT = 1.5e8
+BANDED_FLOPS_LIMIT = 2e9
 
 
 class SymmetricSolver:
