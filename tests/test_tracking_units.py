@@ -288,3 +288,14 @@ def test_gross_errors_are_flagged_not_hidden():
     sig = np.sqrt(np.einsum("fpii->fp", tri.cov))
     good = (tri.flags & GROSS) == 0
     assert np.sqrt(np.mean(err[good] ** 2)) < 3 * np.sqrt(np.mean(sig[good] ** 2))
+
+
+def test_two_rows_of_pins_are_refused_with_a_reason():
+    from tracking.pipeline import _check_one_row
+    from tracking.synthetic import pin_material
+
+    X = pin_material()
+    _check_one_row(_info(X))                       # one row: fine
+    X2 = np.concatenate([X, X + [0.0, 10.0, 0.0]])
+    with pytest.raises(InputError, match="one row"):
+        _check_one_row(ExperimentInfo(pins_X=X2, source="paper.toml"))

@@ -160,6 +160,7 @@ def track_stereo(left_frames: Iterable[np.ndarray], right_frames: Iterable[np.nd
     TrackResult in the specimen frame, columns in the experiment's pin order.
     """
     P = info.n_pins
+    _check_one_row(info)
     left = track_frames(left_frames, P, n_frames=n_frames, detector=detector, config=tracker,
                         name=names[0], progress=progress)
     right = track_frames(right_frames, P, n_frames=n_frames, detector=detector,
@@ -198,6 +199,20 @@ def track_stereo(left_frames: Iterable[np.ndarray], right_frames: Iterable[np.nd
                        tri.residual_px[:, col], flags, uv, Y, reg, match,
                        {"left": left.quality[:F], "right": right.quality[:F]}, messages,
                        {"left": names[0], "right": names[1]})
+
+
+def _check_one_row(info: ExperimentInfo) -> None:
+    """IDs come from the pins' order along one edge: refuse pins that are not in one row."""
+    X = info.pins_X
+    c = X.mean(0)
+    _, sv, vt = np.linalg.svd(X - c)
+    off = np.linalg.norm((X - c) - np.outer((X - c) @ vt[0], vt[0]), axis=1)
+    length = float(np.ptp((X - c) @ vt[0]))
+    k = int(np.argmax(off))
+    if off[k] > max(1.0, 0.05 * length):
+        raise InputError(f"{info.source}: tracking follows one row of pins along an edge, but "
+                         f"pin {info.pin_names[k]} is {off[k]:.1f} mm off the row of the others "
+                         "(several rows are not supported yet)")
 
 
 # --------------------------------------------------------------------------- files
