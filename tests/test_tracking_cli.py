@@ -71,6 +71,12 @@ def test_lossless_video_end_to_end(dataset, tmp_path):
     assert "clamps" in s["frame_defined_by"] and s["gross_errors"] == 0
     z = np.load(tmp_path / "trajectories.npz")
     assert z["cov"].shape == (F, P, 3, 3) and z["registration_params"].shape == (6,)
+    # every pin-frame carries its own pin's ID in both views (no swap anywhere)
+    for c, name in enumerate(("left", "right")):
+        proj = np.asarray(truth["pins_px"][name])
+        d = np.linalg.norm(proj[:, None, :, :] - z["uv"][c][:, :, None, :], axis=-1)
+        own = np.einsum("fpp->fp", d)
+        assert np.all(own < 1.0) and np.all(np.argmin(d, axis=2) == np.arange(P))
 
 
 def test_mp4_and_image_folders(dataset, tmp_path):
@@ -100,9 +106,9 @@ def test_bad_inputs_give_one_clear_line(dataset, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "frames" in err and "short" in err
 
-    # the experiment declares one pin more than the specimen has
+    # the experiment declares one pin more than the specimen shows (one under a clamp)
     exp = (ds / "experiment.toml").read_text()
-    exp = exp.replace("material_mm = [", "material_mm = [\n    [50.0, 20.0, 3.0],", 1)
+    exp = exp.replace("material_mm = [", "material_mm = [\n    [5.0, 2.5, 3.0],", 1)
     (tmp_path / "exp20.toml").write_text(exp)
     rc = _track(ds, tmp_path / "o3", "left.avi", "right.avi", exp=tmp_path / "exp20.toml")
     err = capsys.readouterr().err

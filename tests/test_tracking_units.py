@@ -51,7 +51,8 @@ def test_subpixel_centres_near_the_noise_limit_and_honest_covariance():
     det = det.subset(np.argsort(det.uv[:, 0]))
     err = det.uv - truth
     rms = np.sqrt(np.mean(err ** 2))
-    # contrast 160, noise 2: the disc fit lands near 0.01 px (the CRLB is ~0.007 px)
+    # contrast 160, noise 2: the disc fit lands near 0.01 px, what its own covariance
+    # (the Gauss-Newton information, a Cramer-Rao proxy) says it can reach
     assert rms < 0.025, rms
     pred = np.sqrt(np.mean(det.cov[:, [0, 1], [0, 1]]))
     assert 0.5 < pred / rms < 2.5, (pred, rms)
