@@ -1,0 +1,382 @@
+"""``softscope invert``: fit the experiment's unknowns to tracked pin trajectories.
+
+Reads the experiment file (:mod:`softscope.experiment`), the 3D trajectories that
+``softscope track`` writes (``trajectories.csv``) and optionally a load-cell force CSV;
+builds the FE forward model of the experiment and runs :func:`inversion.optimize` on local
+worker processes or a Dask scheduler. Writes ``DIR/result.json`` and the evaluation journal
+``DIR/journal.sqlite`` (``--resume`` continues an interrupted run without repeating any
+simulation).
+
+Input files
+-----------
+``trajectories.csv``: ``frame,time_s,pin,x_mm,y_mm,z_mm,sx_mm,sy_mm,sz_mm,...`` (further
+columns ignored). ``frame`` indexes the experiment's frames (``load.times_s``), ``time_s``
+must agree with it; ``pin`` is a pin name of the experiment file (``pin0``, ... by default)
+or an index. An empty cell is a value that was not seen: it is left out of the loss, never
+filled in; a (frame, pin) row that is absent counts as not seen too. ``sx_mm`` ... are the
+1-sigma uncertainties (``--sigma-mm`` stands in where they are empty).
+
+``--force CSV``: ``frame,time_s,force_N[,sigma_N]`` (the lifted support's vertical
+reaction, N; ``--force-sigma-n`` where ``sigma_N`` is absent or empty).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softscope.errors import InputError
+
+NAME = "invert"
+HELP = "identify the experiment's unknown parameters from tracked pin trajectories"
+EXAMPLES = """
+softscope invert --experiment data/experiment.toml --observed track/trajectories.csv --out inv
+softscope invert --experiment exp.toml --observed t.csv --force load.csv --budget 300 --out inv
+softscope invert --experiment exp.toml --observed t.csv --out inv --scheduler tcp://10.0.0.5:8786
+softscope invert --experiment exp.toml --observed t.csv --out inv --resume     # after a crash
+"""
+
+JOURNAL = "journal.sqlite"
+RESULT = "result.json"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--experiment", required=True, metavar="EXP",
+                   help="the experiment file (experiment.toml)")
+    p.add_argument("--observed", required=True, metavar="CSV",
+                   help="3D pin trajectories (trajectories.csv from 'softscope track')")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output directory: result.json and journal.sqlite")
+    p.add_argument("--force", metavar="CSV", help="load-cell force: frame,time_s,force_N"
+                   "[,sigma_N]; without it the moduli's common scale is not identifiable")
+    p.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="local worker processes (default 2; 1 = in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a Dask scheduler (tcp://host:8786) to run the simulations on")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run whose journal is in --out")
+    p.add_argument("--budget", type=int, default=150, metavar="N",
+                   help="simulations in all (default 150)")
+    p.add_argument("--batch", type=int, default=10, metavar="N",
+                   help="simulations per batch (default 10)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--mesh", metavar="NX,NY,NZ",
+                   help="FE cells along x, y, z (default: about 2.5 mm along x)")
+    p.add_argument("--levels", type=int, default=32, metavar="N",
+                   help="lift levels solved, interpolated to the frames (default 32)")
+    p.add_argument("--sigma-mm", type=float, metavar="MM",
+                   help="position 1-sigma where the CSV's sx_mm/sy_mm/sz_mm are empty")
+    p.add_argument("--force-sigma-n", type=float, metavar="N",
+                   help="force 1-sigma where the force CSV has no sigma_N")
+    p.add_argument("--timeout", type=float, metavar="S",
+                   help="per-simulation time limit, s (a slower one counts as failed)")
+
+
+# --------------------------------------------------------------------------- CSV reading
+def _num(cell: str, path: Path, line: int, col: str) -> float:
+    cell = cell.strip()
+    if cell == "":
+        return math.nan
+    try:
+        v = float(cell)
+    except ValueError:
+        raise InputError(f"{path}: line {line}: {col} = {cell!r} is not a number") from None
+    if not math.isfinite(v):
+        raise InputError(f"{path}: line {line}: {col} = {cell!r} is not finite (leave the "
+                         "cell empty for a value that was not seen)")
+    return v
+
+
+def _rows(path: Path, required: tuple[str, ...]) -> tuple[list[str], list[tuple[int, dict]]]:
+    try:
+        fh = path.open(newline="", encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected a CSV file") from None
+    with fh:
+        reader = csv.DictReader(fh)
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        missing = [c for c in required if c not in header]
+        if missing:
+            raise InputError(f"{path}: missing column(s) {', '.join(missing)} (header: "
+                             f"{','.join(header) or 'empty'})")
+        reader.fieldnames = header
+        try:
+            rows = [(reader.line_num, row) for row in reader]
+        except (csv.Error, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: not a readable CSV file: {exc}") from None
+    return header, rows
+
+
+def _frame_of(row: dict, path: Path, line: int, times: np.ndarray) -> int:
+    cell = (row.get("frame") or "").strip()
+    try:
+        f = int(cell)
+    except ValueError:
+        raise InputError(f"{path}: line {line}: frame = {cell!r} is not an integer") from None
+    if not 0 <= f < len(times):
+        raise InputError(f"{path}: line {line}: frame {f} is outside the experiment's "
+                         f"{len(times)} frames (load.times_s)")
+    if "time_s" in row and (row.get("time_s") or "").strip():
+        t = _num(row["time_s"], path, line, "time_s")
+        tol = 1e-4 + 1e-3 * float(np.min(np.diff(times))) if len(times) > 1 else 1e-4
+        if abs(t - times[f]) > tol:
+            raise InputError(f"{path}: line {line}: time_s = {t:g} s but the experiment's "
+                             f"frame {f} is at {times[f]:g} s (load.times_s): wrong "
+                             "experiment file or frame numbering?")
+    return f
+
+
+def read_trajectories(path: str | Path, experiment: Any, sigma_mm: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Observed pin positions and their sigmas from a trajectories CSV.
+
+    Parameters
+    ----------
+    path : the CSV (see the module docstring for its columns).
+    experiment : :class:`softscope.experiment.Experiment` (frames and pin names).
+    sigma_mm : 1-sigma used where the sigma cells are empty or the columns absent.
+
+    Returns
+    -------
+    y : (F, P, 3) mm, NaN where not seen.
+    sigma : (F, P, 3) mm, NaN where not seen.
+    """
+    path = Path(path)
+    header, rows = _rows(path, ("frame", "pin", "x_mm", "y_mm", "z_mm"))
+    times = experiment.frame_times
+    names = experiment.pins.pin_names
+    index = {n: i for i, n in enumerate(names)}
+    F, P = len(times), len(names)
+    y = np.full((F, P, 3), np.nan)
+    s = np.full((F, P, 3), np.nan)
+    seen: set[tuple[int, int]] = set()
+    has_sigma = all(c in header for c in ("sx_mm", "sy_mm", "sz_mm"))
+    if not has_sigma and sigma_mm is None:
+        raise InputError(f"{path}: no sx_mm, sy_mm, sz_mm columns: give the position "
+                         "uncertainty with --sigma-mm")
+    for line, row in rows:
+        f = _frame_of(row, path, line, times)
+        pin = (row.get("pin") or "").strip()
+        if pin in index:
+            j = index[pin]
+        elif pin.isdigit() and int(pin) < P:
+            j = int(pin)
+        else:
+            raise InputError(f"{path}: line {line}: pin {pin!r} is not a pin of the "
+                             f"experiment ({names[0]} ... {names[-1]}, or 0 ... {P - 1})")
+        if (f, j) in seen:
+            raise InputError(f"{path}: line {line}: frame {f}, pin {pin} appears twice")
+        seen.add((f, j))
+        for a, c in enumerate("xyz"):
+            v = _num(row.get(f"{c}_mm") or "", path, line, f"{c}_mm")
+            if math.isnan(v):
+                continue
+            sg = _num(row.get(f"s{c}_mm") or "", path, line, f"s{c}_mm") if has_sigma \
+                else math.nan
+            if math.isnan(sg):
+                if sigma_mm is None:
+                    raise InputError(f"{path}: line {line}: {c}_mm is given but s{c}_mm is "
+                                     "empty: give --sigma-mm for such cells")
+                sg = sigma_mm
+            if not sg > 0:
+                raise InputError(f"{path}: line {line}: s{c}_mm = {sg:g} must be > 0")
+            y[f, j, a], s[f, j, a] = v, sg
+    if not np.isfinite(y).any():
+        raise InputError(f"{path}: no pin position was observed (every cell empty)")
+    return y, s
+
+
+def read_force(path: str | Path, experiment: Any, sigma_n: float | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Load-cell force (F,) N and its sigma (F,) N (NaN where not measured)."""
+    path = Path(path)
+    header, rows = _rows(path, ("frame", "force_N"))
+    times = experiment.frame_times
+    y = np.full(len(times), np.nan)
+    s = np.full(len(times), np.nan)
+    for line, row in rows:
+        f = _frame_of(row, path, line, times)
+        if not math.isnan(y[f]):
+            raise InputError(f"{path}: line {line}: frame {f} appears twice")
+        v = _num(row.get("force_N") or "", path, line, "force_N")
+        if math.isnan(v):
+            continue
+        sg = _num(row.get("sigma_N") or "", path, line, "sigma_N") if "sigma_N" in header \
+            else math.nan
+        if math.isnan(sg):
+            if sigma_n is None:
+                raise InputError(f"{path}: line {line}: no sigma_N: give --force-sigma-n")
+            sg = sigma_n
+        if not sg > 0:
+            raise InputError(f"{path}: line {line}: sigma_N = {sg:g} must be > 0")
+        y[f], s[f] = v, sg
+    if not np.isfinite(y).any():
+        raise InputError(f"{path}: no force value was given")
+    return y, s
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _mesh(text: str | None) -> tuple[int, int, int] | None:
+    if not text:
+        return None
+    try:
+        m = tuple(int(v) for v in text.split(","))
+        if len(m) != 3 or min(m) < 1:
+            raise ValueError
+    except ValueError:
+        raise InputError(f"--mesh {text!r}: expected three positive integers NX,NY,NZ") \
+            from None
+    return m  # type: ignore[return-value]
+
+
+# --------------------------------------------------------------------------- the command
+def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
+           force: str | Path | None = None, workers: int = 2, scheduler: str | None = None,
+           resume: bool = False, budget: int = 150, batch: int = 10, seed: int = 0,
+           mesh: tuple[int, int, int] | None = None, levels: int = 32,
+           sigma_mm: float | None = None, force_sigma_n: float | None = None,
+           timeout: float | None = None, progress: Any = None) -> dict[str, Any]:
+    """Run the inversion of an experiment and write ``out/result.json``.
+
+    Parameters are those of the command line (see ``softscope invert --help``);
+    ``progress`` is called with every :class:`inversion.Progress`.
+
+    Returns
+    -------
+    dict
+        The content of ``result.json``.
+    """
+    from fem.forward import ForwardModel
+    from inversion import ObservationBlock, Observations, optimize
+    from softscope.experiment import load_experiment
+
+    if budget < 1:
+        raise InputError(f"--budget must be >= 1, got {budget}")
+    if batch < 1:
+        raise InputError(f"--batch must be >= 1, got {batch}")
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    if levels < 0:
+        raise InputError(f"--levels must be >= 0, got {levels}")
+    exp_path, obs_path = Path(experiment), Path(observed)
+    exp = load_experiment(exp_path)
+    y, s = read_trajectories(obs_path, exp, sigma_mm)
+    blocks = [ObservationBlock("pins", y, np.where(np.isnan(y), 1.0, s))]
+    if force is not None:
+        fy, fs = read_force(force, exp, force_sigma_n)
+        blocks.append(ObservationBlock("force", fy, np.where(np.isnan(fy), 1.0, fs)))
+    obs = Observations(blocks)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a directory")
+    journal = out / JOURNAL
+    if journal.exists() and not resume:
+        raise InputError(f"{journal} exists: pass --resume to continue that run, or choose "
+                         "another --out")
+    if resume and not journal.exists():
+        raise InputError(f"--resume: no journal {journal} to resume")
+    out.mkdir(parents=True, exist_ok=True)
+    problem = exp.to_problem(mesh=mesh, levels=levels)
+    model = ForwardModel(problem)
+    space = exp.space()
+    executor: Any
+    if scheduler:
+        executor = scheduler if "://" in scheduler else f"tcp://{scheduler}"
+    else:
+        executor = "serial" if workers == 1 else "processes"
+    t0 = time.time()
+    res = optimize(model, space, obs, budget=budget, batch_size=batch, executor=executor,
+                   n_workers=None if scheduler or workers == 1 else workers, timeout=timeout,
+                   journal=str(journal), seed=seed, callback=progress)
+    wall = time.time() - t0
+    rep = res.identifiability
+    params = {}
+    for n in space.names:
+        e = rep.estimates.get(n) if rep is not None else None
+        params[n] = {
+            "value": float(res.best_params[n]), "unit": space[n].unit,
+            "status": res.status[n], "sigma": res.sigma[n],
+            "factor": None if e is None else e.factor,
+            "interval": None if e is None or e.interval is None else list(e.interval),
+            "note": "" if e is None else e.note,
+        }
+    doc = {
+        "format": "softscope-inversion-result/1",
+        "parameters": params,
+        "combinations": [] if rep is None else [c.to_dict() for c in rep.combinations],
+        "summary": res.summary(),
+        "evaluations": res.n_evaluations, "failed": res.n_failed,
+        "evaluations_by_phase": res.evaluations_by_phase,
+        "best_chi2": res.best_loss,
+        "reduced_chi2": None if rep is None else rep.reduced_chi2,
+        "wall_time_s": wall, "seed": seed, "budget": budget, "batch": batch,
+        "resumed": bool(resume), "versions": res.versions,
+        "inputs": {"experiment": str(exp_path), "experiment_sha256": _sha256(exp_path),
+                   "observed": str(obs_path), "observed_sha256": _sha256(obs_path),
+                   "force": None if force is None else str(force),
+                   "n_observed": obs.n_observed, "n_missing": obs.n_missing},
+        "model": {"mesh": list(problem.mesh), "levels": levels,
+                  "material": problem.material, "inclusion": problem.inclusion,
+                  "defaults": dict(problem.defaults)},
+        "executor": scheduler or (f"{workers} local processes" if workers > 1
+                                  else "in-process"),
+        "journal": str(journal),
+        "inversion": res.to_dict(trials=False),
+    }
+    (out / RESULT).write_text(json.dumps(doc, indent=2, default=_default, allow_nan=False))
+    return doc
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    return str(obj)
+
+
+def _fmt_params(params: dict[str, Any] | None) -> str:
+    return " ".join(f"{k}={v:.4g}" for k, v in (params or {}).items())
+
+
+def run(args: argparse.Namespace, ctx: Any) -> int:
+    bar = ctx.progress(total=args.budget, desc="invert", unit="sim")
+
+    def on_progress(p: Any) -> None:
+        bar.n = p.evaluation
+        post = {"phase": p.phase}
+        if p.best_loss is not None:
+            post["best_chi2"] = f"{p.best_loss:.4g}"
+            post["at"] = _fmt_params(p.best_params)
+        bar.set_postfix(post, refresh=False)
+        bar.refresh()
+
+    try:
+        doc = invert(args.experiment, args.observed, args.out, force=args.force,
+                     workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                     budget=args.budget, batch=args.batch, seed=args.seed,
+                     mesh=_mesh(args.mesh), levels=args.levels, sigma_mm=args.sigma_mm,
+                     force_sigma_n=args.force_sigma_n, timeout=args.timeout,
+                     progress=on_progress)
+    finally:
+        bar.close()
+    text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
+            f"{Path(args.out) / JOURNAL}")
+    ctx.emit({k: doc[k] for k in ("parameters", "combinations", "evaluations", "failed",
+                                  "best_chi2", "reduced_chi2", "wall_time_s", "seed",
+                                  "journal")} | {"result": str(Path(args.out) / RESULT)},
+             text)
+    return 0
