@@ -392,8 +392,6 @@ def _median_spacing(pts: np.ndarray) -> float:
 
 
 def _detect_charuco(gray: np.ndarray, board: BoardSpec) -> tuple[np.ndarray, np.ndarray] | None:
-    import cv2
-
     det = _charuco_detector(board)
     ch_corners, ch_ids, _m_corners, _m_ids = det.detectBoard(gray)
     if ch_ids is None or len(ch_ids) == 0:

@@ -9,9 +9,10 @@ from typing import Any
 NAME = "calibrate"
 HELP = "calibrate a stereo pair from ChArUco or chessboard images (folders, globs or videos)"
 EXAMPLES = """
-softscope calibrate --left calib/left --right calib/right --board calib/board.json --out calib.json
-softscope calibrate --left 'data/left[0-9]*.jpg' --right 'data/right[0-9]*.jpg' --board chess9x6.json --out calib.json --export-yaml stereo.yml
-softscope calibrate --left left.mp4 --right right.mp4 --every 10 --board board.json --out calib.json --rational --json
+softscope calibrate --left calib/left --right calib/right --board board.json --out calib.json
+softscope calibrate --left 'data/left[0-9]*.jpg' --right 'data/right[0-9]*.jpg' ...
+softscope calibrate ... --export-yaml stereo.yml --export-toml calibration.toml
+softscope calibrate --left left.mp4 --right right.mp4 --every 10 ... --rational --json
 """
 
 
@@ -31,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="views with fewer detected corners are rejected (default 8)")
     p.add_argument("--refine", choices=("saddle", "subpix", "none"), default="saddle",
                    help="corner sub-pixel method (default saddle: the most accurate)")
-    p.add_argument("--export-yaml", metavar="F", help="also write OpenCV YAML (M1 D1 M2 D2 R T ...)")
+    p.add_argument("--export-yaml", metavar="F",
+                   help="also write OpenCV YAML (M1 D1 M2 D2 R T ...)")
     p.add_argument("--export-toml", metavar="F", help="also write aniposelib TOML")
 
 
