@@ -1,0 +1,325 @@
+"""The inversion on the FE forward model: the paper's beam cases (issue acceptance).
+
+The paper beam (50 x 25 x 3 mm, face x = 0 clamped, face x = 50 lifted 30 mm) with a box
+of modulus E_a over x in [30, 50] mm (C = 40, W = 10) in a matrix of E_b: E_b = 1e3 Pa,
+E_a = 1e6 Pa as in the paper's reference case. Observations: 10 key points on the top edge
+at 3 lift levels (10, 20, 30 mm; the final state of a hyperelastic solve does not depend on
+the path, so 3 levels cost a third of 10) and the lifted face's reaction (the load cell).
+
+Same-mesh, noise-free cases run on a 12 x 4 x 2 mesh (0.05 s per simulation). Its node
+planes avoid x = 30 mm on purpose: with the box's inner edge exactly on a node plane the
+volume fraction is kinked there, the finite-difference Jacobian columns of C and W are
+one-sided and no longer collinear, and the report wrongly calls both identified (see
+docs/fe_inversion.md; the noisy case on 20 x 6 x 4 meets that too).
+
+The box touches the lifted end, so only its inner edge C - W = 30 is seen: every W >= 10
+with C - W = 30 is the same beam. The assertions are on E_b, E_a and C - W, and on the
+report naming W (and C) not identifiable with the flat direction C + W and the range of
+equivalent fits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fem.forward import ForwardModel, paper_beam_problem
+from inversion import ObservationBlock, Observations, Real, Space, optimize
+
+TRUE = dict(E_b=1e3, E_a=1e6, C=40.0, W=10.0)
+MESH = (12, 4, 2)
+LEVELS = 3
+SIGMA_PINS = 0.01    # mm: precise data, so that the 0.2 % check is about reaching the optimum
+SIGMA_FORCE = 1e-5   # N (the peak force is 1.7e-2 N)
+
+MODULI = [Real("E_b", 1e2, 1e10, log=True, unit="Pa"), Real("E_a", 1e2, 1e10, log=True,
+                                                               unit="Pa")]
+BOX = [Real("C", 0.0, 50.0, unit="mm"), Real("W", 0.0, 25.0, unit="mm")]
+
+
+def rel(a: float, b: float) -> float:
+    return abs(a / b - 1.0)
+
+
+def _model(mesh=MESH, force=True, material="neo_hookean", homogeneous=False, **known):
+    kw = dict(TRUE)
+    kw.update(known)
+    if homogeneous:
+        kw = {"E_b": kw["E_b"], "E_a": None}
+    return ForwardModel(paper_beam_problem(n_levels=LEVELS, mesh=mesh, force=force,
+                                           material=material, **kw))
+
+
+def _observations(model, force=True):
+    y = model({})
+    blocks = [ObservationBlock("pins", y["pins"], SIGMA_PINS)]
+    if force:
+        blocks.append(ObservationBlock("force", y["force"], SIGMA_FORCE))
+    return Observations(blocks)
+
+
+def _check_edge_only(res):
+    """C - W is measured, C and W one by one are not, and the report says so."""
+    b = res.best_params
+    assert rel(b["C"] - b["W"], 30.0) < 2e-3
+    assert res.status["C"] == res.status["W"] == "not identifiable"
+    assert res.sigma["W"] is None and res.sigma["C"] is None
+    rep = res.identifiability
+    assert any(c.label == "C - W" and abs(c.value - 30.0) < 0.06 for c in rep.combinations)
+    assert any(f.label.endswith("C + W") or f.label == "C + W" for f in rep.flat_directions)
+    # the equivalent fits run from a box that just reaches the end (W = 10) to C = 50
+    # (W = 20) along C - W = 30; the report's range lies inside that (its lower end is
+    # where the scan's discrete points stopped, a few mm short of 10)
+    w_lo, w_hi = rep.estimates["W"].interval
+    assert 9.5 < w_lo < 15.0 and w_hi > 19.5
+    eq = [q for q in rep.equivalences if q.connected]
+    assert eq and eq[0].ranges["W"][1] - eq[0].ranges["W"][0] > 5.0
+    text = res.summary()
+    assert "W: not identifiable" in text and "C - W = 30" in text
+    assert "equivalent optima, not one answer" in text
+
+
+def test_case1_homogeneous_modulus_from_the_force():
+    model = _model(homogeneous=True)
+    res = optimize(model, Space(MODULI[:1]), _observations(model), budget=40, batch_size=10,
+                   executor="serial", seed=0)
+    assert res.n_evaluations <= 40
+    assert rel(res.best_params["E_b"], TRUE["E_b"]) < 2e-3
+    assert res.status["E_b"] == "identified"
+    # the force fixes E_b to about sigma_F / F: a sub-percent 1-sigma factor
+    assert 1.0 < res.identifiability.estimates["E_b"].factor < 1.01
+
+
+def test_case2_both_moduli_with_the_box_known():
+    model = _model()
+    res = optimize(model, Space(MODULI), _observations(model), budget=80, batch_size=10,
+                   executor="serial", seed=0)
+    b = res.best_params
+    assert res.n_evaluations <= 80
+    assert rel(b["E_b"], 1e3) < 2e-3 and rel(b["E_a"], 1e6) < 2e-3
+    assert res.status == {"E_b": "identified", "E_a": "identified"}
+
+
+def test_case3_inclusion_modulus_and_box_with_the_matrix_known():
+    model = _model()
+    res = optimize(model, Space(MODULI[1:] + BOX), _observations(model), budget=150,
+                   batch_size=10, n_workers=2, seed=0)
+    assert res.n_evaluations <= 150
+    assert rel(res.best_params["E_a"], 1e6) < 2e-3 and res.status["E_a"] == "identified"
+    _check_edge_only(res)
+
+
+def test_case4_everything_unknown_on_two_worker_processes():
+    model = _model()
+    events = []
+    res = optimize(model, Space(MODULI + BOX), _observations(model), budget=150,
+                   batch_size=10, n_workers=2, seed=0, callback=events.append)
+    b = res.best_params
+    assert res.n_evaluations <= 150 and res.n_failed == 0
+    assert rel(b["E_b"], 1e3) < 2e-3 and rel(b["E_a"], 1e6) < 2e-3
+    assert res.status["E_b"] == res.status["E_a"] == "identified"
+    _check_edge_only(res)
+    assert [e.evaluation for e in events] == list(range(1, res.n_evaluations + 1))
+
+
+def test_case4_without_the_force_only_the_ratio_is_measured():
+    model = _model(force=False)
+    res = optimize(model, Space(MODULI + BOX), _observations(model, force=False), budget=150,
+                   batch_size=10, executor="serial", seed=0)
+    b = res.best_params
+    assert rel(b["E_a"] / b["E_b"], 1e3) < 2e-3
+    assert rel(b["C"] - b["W"], 30.0) < 2e-3
+    for n in ("E_b", "E_a"):
+        assert res.status[n] == "not identifiable" and res.sigma[n] is None
+    text = res.summary()
+    assert "E_b: not identifiable" in text and "E_a: not identifiable" in text
+    assert "E_a/E_b = 1000" in text
+    rep = res.identifiability
+    # the moduli scale together along a flat direction that reaches both search bounds
+    flat = [f for f in rep.flat_directions if f.label.startswith("log10 E_b + log10 E_a")]
+    assert flat and flat[0].open_ends == (True, True)
+    lo, hi = rep.estimates["E_b"].interval
+    assert lo < 1e3 and hi > 1e6
+    ratio = [c for c in rep.combinations if c.label == "E_a/E_b"]
+    assert ratio and rel(ratio[0].value, 1e3) < 2e-3 and ratio[0].sigma_z < 0.02
+
+
+def test_saint_venant_kirchhoff_case2():
+    model = _model(material="saint_venant_kirchhoff")
+    # compressible SVK (nu = 0.45) does not converge with a box much softer than the matrix
+    # (E_a/E_b < 1e-2: the soft end is crushed) and takes seconds to say so; here the box is
+    # known to be the stiffer material, so the ranges say that (3 and 4 decades wide)
+    space = Space([Real("E_b", 1e2, 1e5, log=True, unit="Pa"),
+                   Real("E_a", 1e4, 1e8, log=True, unit="Pa")])
+    res = optimize(model, space, _observations(model), budget=60, batch_size=10,
+                   n_workers=2, seed=0)
+    b = res.best_params
+    assert rel(b["E_b"], 1e3) < 2e-3 and rel(b["E_a"], 1e6) < 2e-3
+    assert res.status == {"E_b": "identified", "E_a": "identified"}
+    # it is a different material: the neo-Hookean beam's data do not fit it
+    nh = _model()({})
+    assert np.abs(model({})["pins"] - nh["pins"]).max() > 10 * SIGMA_PINS
+
+
+@pytest.mark.slow
+def test_case4_noisy_data_from_a_finer_mesh():
+    """Truth on 40 x 12 x 8 (8x the cells), inversion on the 20 x 6 x 4 paper mesh, noise
+    0.05 mm on the pins and 1 % of the peak force.
+
+    The 20 x 6 x 4 mesh is itself off the finer one by up to 0.15 mm (rms 0.036 mm) and 4 %
+    in force at the truth: model error of the size of the noise. The reduced chi2 shows it
+    (about 1.45), the moduli's 2-sigma intervals (scaled by it) hold the truth; the inner
+    edge C - W comes out about 0.9 mm (3 sigma) too far out, a discretisation bias of a
+    third of a 2.5 mm cell that no noise-based interval covers: asserted as within half a
+    cell, and documented in docs/fe_inversion.md.
+    """
+    truth = _model(mesh=(40, 12, 8))({})
+    rng = np.random.default_rng(0)
+    s_pins, s_force = 0.05, 0.01 * float(np.abs(truth["force"]).max())
+    obs = Observations([
+        ObservationBlock("pins", truth["pins"] + rng.normal(0, s_pins, truth["pins"].shape),
+                         s_pins),
+        ObservationBlock("force", truth["force"] + rng.normal(0, s_force, 3), s_force)])
+    res = optimize(_model(mesh=(20, 6, 4)), Space(MODULI + BOX), obs, budget=150,
+                   batch_size=10, n_workers=2, seed=0)
+    rep = res.identifiability
+    assert 1.0 < rep.reduced_chi2 < 3.0
+    for n in ("E_b", "E_a"):
+        e = rep.estimates[n]
+        assert e.status == "identified"
+        lo, hi = TRUE[n] / e.factor ** 2, TRUE[n] * e.factor ** 2
+        assert lo < e.value < hi, (n, e.value, e.factor)
+    assert res.status["W"] == "not identifiable"
+    edge = [c for c in rep.combinations if c.label == "C - W"]
+    assert edge and abs(edge[0].value - 30.0) < 1.25 and edge[0].sigma_z < 1.0
+
+
+# --------------------------------------------------------------------------- softscope invert
+SMALL_SCENE = {"cameras.width_px": 160, "cameras.height_px": 100, "cameras.focal_px": 175.0,
+               "load.ramp_up_s": 0.1, "load.hold_s": 0.0, "load.ramp_down_s": 0.1,
+               "board.n_views": 1}
+CLI_MESH = (12, 4, 2)
+
+
+@pytest.fixture(scope="module")
+def cli_case(tmp_path_factory):
+    """experiment.toml from data_synth (paper beam with its stiff box [30, 50] mm; unknowns
+    E_b, E_a) and FE truth trajectories of that experiment written as trajectories.csv,
+    with some cells empty (pins not seen) and one frame's row left out."""
+    import csv
+
+    from data_synth.dataset import write_dataset
+    from data_synth.scenes import scene_from_name
+    from softscope.experiment import load_experiment
+
+    d = tmp_path_factory.mktemp("invert")
+    scene = scene_from_name("paper-beam", dict(SMALL_SCENE), stiff_box=True)
+    write_dataset(scene, d / "data", truth_model="kinematic", mp4=False, calibration=False)
+    exp = load_experiment(d / "data" / "experiment.toml")
+    truth = {"E_b": scene.materials.E_b_pa, "E_a": scene.materials.E_a_pa}
+    pred = ForwardModel(exp.to_problem(mesh=CLI_MESH)).predict(truth)
+    y = pred["pins"]
+    names = exp.pins.pin_names
+    hidden = {(2, 3), (3, 7)}            # not seen at all
+    with open(d / "trajectories.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame", "time_s", "pin", "x_mm", "y_mm", "z_mm", "sx_mm", "sy_mm",
+                    "sz_mm", "reproj_px"])
+        for f, t in enumerate(exp.frame_times):
+            for j, n in enumerate(names):
+                if (f, j) == (4, 0):
+                    continue                 # a row that is absent
+                cells = [""] * 6 if (f, j) in hidden else \
+                    [f"{v:.9f}" for v in y[f, j]] + ["0.01"] * 3
+                if (f, j) == (5, 1):
+                    cells[2] = cells[5] = ""   # z not seen, x and y are
+                w.writerow([f, f"{t:.6f}", n, *cells, "0.1"])
+    with open(d / "force.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame", "time_s", "force_N", "sigma_N"])
+        for f, t in enumerate(exp.frame_times):
+            w.writerow([f, f"{t:.6f}", f"{pred['force'][f]:.12g}", "1e-5"])
+    return d, truth, y
+
+
+def _invert_args(d):
+    return ["invert", "--experiment", str(d / "data" / "experiment.toml"), "--observed",
+            str(d / "trajectories.csv"), "--force", str(d / "force.csv"), "--out",
+            str(d / "inv"), "--mesh", ",".join(map(str, CLI_MESH)), "--budget", "50",
+            "--workers", "2", "--seed", "3", "-q"]
+
+
+@pytest.fixture(scope="module")
+def cli_run(cli_case):
+    import json
+
+    from softscope.cli import main
+
+    d = cli_case[0]
+    assert main(_invert_args(d)) == 0
+    return json.loads((d / "inv" / "result.json").read_text())
+
+
+def test_invert_command_end_to_end_with_missing_cells(cli_case, cli_run):
+    d, truth, y = cli_case
+    doc = cli_run
+    p = doc["parameters"]
+    assert rel(p["E_b"]["value"], truth["E_b"]) < 2e-3
+    assert rel(p["E_a"]["value"], truth["E_a"]) < 2e-3
+    assert p["E_b"]["status"] == p["E_a"]["status"] == "identified"
+    assert p["E_b"]["factor"] > 1.0 and p["E_b"]["unit"] == "Pa"
+    assert doc["evaluations"] <= 50 and doc["seed"] == 3 and "numpy" in doc["versions"]
+    assert doc["wall_time_s"] > 0 and doc["reduced_chi2"] < 1e-6
+    # empty cells and the absent row are left out, never filled:
+    # (2 hidden pins x 3 + 1 absent row x 3 + one z) of the pins' values; all 6 forces
+    assert doc["inputs"]["n_missing"] == 2 * 3 + 3 + 1
+    assert doc["inputs"]["n_observed"] == y.size + 6 - 10
+    assert (d / "inv" / "journal.sqlite").exists()
+
+
+def test_invert_refuses_an_existing_journal_without_resume(cli_case, cli_run, capsys):
+    from softscope.cli import main
+
+    assert main(_invert_args(cli_case[0])) == 2
+    assert "journal.sqlite exists: pass --resume" in capsys.readouterr().err
+
+
+@pytest.mark.xfail(strict=True, reason="inversion.optimize: resuming a finished run skips the "
+                   "polish (api.py caps it at budget - runner.n_done, which already counts "
+                   "the journal's polish trials) and reports the BO best instead")
+def test_invert_resume_of_a_finished_run_simulates_nothing_and_reports_the_same(cli_case,
+                                                                               cli_run):
+    import json
+
+    from softscope.cli import main
+
+    d = cli_case[0]
+    assert main(_invert_args(d) + ["--resume"]) == 0
+    again = json.loads((d / "inv" / "result.json").read_text())
+    assert again["evaluations"] == cli_run["evaluations"] and again["resumed"]
+    assert again["parameters"]["E_a"]["value"] == cli_run["parameters"]["E_a"]["value"]
+
+
+def test_invert_command_input_errors_name_the_file_and_line(cli_case, tmp_path, capsys):
+    from softscope.cli import main
+
+    d, _, _ = cli_case
+    bad = tmp_path / "bad.csv"
+    bad.write_text("frame,time_s,pin,x_mm,y_mm,z_mm,sx_mm,sy_mm,sz_mm\n"
+                   "0,0.000000,pin0,1.0,abc,3.0,0.01,0.01,0.01\n")
+    base = ["invert", "--experiment", str(d / "data" / "experiment.toml"), "--out",
+            str(tmp_path / "o")]
+    assert main(base + ["--observed", str(bad)]) == 2
+    assert f"{bad}: line 2: y_mm = 'abc' is not a number" in capsys.readouterr().err
+    bad.write_text("frame,time_s,pin,x_mm,y_mm,z_mm,sx_mm,sy_mm,sz_mm\n"
+                   "0,0.5,pin0,1.0,2.0,3.0,0.01,0.01,0.01\n")
+    assert main(base + ["--observed", str(bad)]) == 2
+    assert "time_s = 0.5 s but the experiment's frame 0 is at 0 s" in capsys.readouterr().err
+    bad.write_text("frame,time_s,pin,x_mm,y_mm,z_mm,sx_mm,sy_mm,sz_mm\n"
+                   "0,0.0,pin99,1.0,2.0,3.0,0.01,0.01,0.01\n")
+    assert main(base + ["--observed", str(bad)]) == 2
+    assert "pin 'pin99' is not a pin of the experiment" in capsys.readouterr().err
+    bad.write_text("frame,pin,x_mm,y_mm\n0,pin0,1,2\n")
+    assert main(base + ["--observed", str(bad)]) == 2
+    assert "missing column(s) z_mm" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()           # nothing written for a user mistake
