@@ -31,16 +31,21 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator,
-                      model_validator)
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from softscope.errors import InputError
 
-__all__ = ["Experiment", "load_experiment", "parse_experiment", "Unknown", "Known",
-           "default_mesh"]
+__all__ = [
+    "Experiment",
+    "Known",
+    "Unknown",
+    "default_mesh",
+    "load_experiment",
+    "parse_experiment",
+]
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -76,7 +81,7 @@ class Material(_Strict):
     density_kg_m3: NonNegFloat | None = None
 
     @model_validator(mode="after")
-    def _nu(self) -> "Material":
+    def _nu(self) -> Material:
         if self.incompressible and self.poisson_ratio not in (None, 0.5):
             raise ValueError("poisson_ratio must be 0.5 (or left out) for an incompressible "
                              "material")
@@ -97,7 +102,7 @@ class Pins(_Strict):
     names: list[str] | None = None
 
     @model_validator(mode="after")
-    def _names(self) -> "Pins":
+    def _names(self) -> Pins:
         if self.names is not None:
             if len(self.names) != len(self.material_mm):
                 raise ValueError(f"{len(self.names)} names for {len(self.material_mm)} pins")
@@ -122,7 +127,7 @@ class Clamp(_Strict):
     holds: str = ""
 
     @model_validator(mode="after")
-    def _range(self) -> "Clamp":
+    def _range(self) -> Clamp:
         if self.x_max_mm < self.x_min_mm:
             raise ValueError(f"x_max_mm ({self.x_max_mm}) < x_min_mm ({self.x_min_mm})")
         return self
@@ -138,7 +143,7 @@ class Pusher(_Strict):
     motion: Literal["lift"] = "lift"
 
 
-BoundaryCondition = Annotated[Union[Clamp, Pusher], Field(discriminator="type")]
+BoundaryCondition = Annotated[Clamp | Pusher, Field(discriminator="type")]
 
 
 class Load(_Strict):
@@ -156,7 +161,7 @@ class Load(_Strict):
     lift_mm: Annotated[list[FiniteFloat], Field(min_length=2)]
 
     @model_validator(mode="after")
-    def _history(self) -> "Load":
+    def _history(self) -> Load:
         if len(self.times_s) != len(self.lift_mm):
             raise ValueError(f"times_s has {len(self.times_s)} values, lift_mm "
                              f"{len(self.lift_mm)}: they must pair up")
@@ -213,7 +218,7 @@ class StiffBox(_Strict):
     x_max_mm: FiniteFloat
 
     @model_validator(mode="after")
-    def _range(self) -> "StiffBox":
+    def _range(self) -> StiffBox:
         if not self.x_max_mm > self.x_min_mm:
             raise ValueError(f"x_max_mm ({self.x_max_mm}) must be > x_min_mm "
                              f"({self.x_min_mm})")
@@ -258,7 +263,7 @@ class Unknown(_Strict):
         return _check_param_name(v)
 
     @model_validator(mode="after")
-    def _bounds(self) -> "Unknown":
+    def _bounds(self) -> Unknown:
         _check_unit(self.name, self.unit)
         if not self.low < self.high:
             raise ValueError(f"low ({self.low:g}) must be < high ({self.high:g})")
@@ -286,7 +291,7 @@ class Known(_Strict):
         return _check_param_name(v)
 
     @model_validator(mode="after")
-    def _unit(self) -> "Known":
+    def _unit(self) -> Known:
         _check_unit(self.name, self.unit)
         return self
 
@@ -316,7 +321,7 @@ class Experiment(_Strict):
     known: list[Known] = Field(default_factory=list)
 
     @model_validator(mode="after")
-    def _consistent(self) -> "Experiment":
+    def _consistent(self) -> Experiment:
         L, W, H = self.specimen.length_mm, self.specimen.width_mm, self.specimen.thickness_mm
         X = np.asarray(self.pins.material_mm, float)
         out = np.flatnonzero(np.any((X < -1e-9) | (X > np.array([L, W, H]) + 1e-9), axis=1))
@@ -498,8 +503,7 @@ def _message(err: dict[str, Any]) -> str:
     where = _loc(tuple(err.get("loc", ())))
     kind = err.get("type", "")
     msg = err.get("msg", "")
-    if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
+    msg = msg.removeprefix("Value error, ")
     if kind == "extra_forbidden":
         return f"{where}: unknown key (not part of the experiment file; check its spelling)"
     if kind == "missing":

@@ -26,7 +26,7 @@ import pytest
 from fem.forward import ForwardModel, paper_beam_problem
 from inversion import ObservationBlock, Observations, Real, Space, optimize
 
-TRUE = dict(E_b=1e3, E_a=1e6, C=40.0, W=10.0)
+TRUE = {"E_b": 1e3, "E_a": 1e6, "C": 40.0, "W": 10.0}
 MESH = (12, 4, 2)
 LEVELS = 3
 SIGMA_PINS = 0.01    # mm: precise data, so that the 0.2 % check is about reaching the optimum
