@@ -202,8 +202,15 @@ def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
             z = 6.0
         elif z < -6.0:
             z = -6.0
-        S = 0.5 * math.erfc(z)
-        gz = math.exp(-z * z) / 1.7724538509055159 if live else 0.0
+        # erfc by Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7, i.e. < 1e-4 DN here),
+        # sharing exp(-z^2) with the derivative: one transcendental per pixel.
+        ez = math.exp(-z * z)
+        az = abs(z)
+        tt = 1.0 / (1.0 + 0.3275911 * az)
+        ec = tt * (0.254829592 + tt * (-0.284496736 + tt * (1.421413741 + tt * (
+            -1.453152027 + tt * 1.061405429)))) * ez
+        S = 0.5 * ec if z >= 0.0 else 1.0 - 0.5 * ec
+        gz = ez / 1.7724538509055159 if live else 0.0
         dS = -kap * gz
         inv_n = 1.0 / nrm
         xs = X[i] / half
@@ -285,14 +292,15 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
                     or abs(trial[0]) > half or abs(trial[1]) > half):
                 ok = False
             if ok:
-                _disc_model(trial, X, Y, F2, J2, False)
+                _disc_model(trial, X, Y, F2, J2, True)
                 cost2 = 0.0
                 for i in range(m):
                     r2 = z[i] - F2[i]
                     cost2 += W[i] * r2 * r2
                 if cost2 < cost:
                     th = trial
-                    _disc_model(th, X, Y, F, J, True)
+                    F[:] = F2
+                    J[:, :] = J2
                     res = z - F
                     lam *= 0.3
                     if lam < 1e-7:
@@ -377,6 +385,9 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     X = np.broadcast_to(off[None, :], (2 * half + 1, 2 * half + 1)).ravel()
     Y = np.broadcast_to(off[:, None], (2 * half + 1, 2 * half + 1)).ravel()
     Z = P.reshape(n, -1)
+    # A round patch: the corners hold only background (and, more often, clutter).
+    inside = X ** 2 + Y ** 2 <= (half + 0.5) ** 2
+    X, Y, Z = X[inside], Y[inside], Z[:, inside]
     m = Z.shape[1]
 
     # Initial values: border median as background, weighted centroid, moments for the shape.

@@ -372,7 +372,7 @@ class PinTracker:
                         a_med = 0.5 * (Va[ar, lo] + Va[ar, hi])
                         rq = det.radius / r_med
                         aq = np.abs(det.amplitude) / a_med
-                    alike = (rq > 0.5) & (rq < 2.0) & (aq > 0.5) & (aq < 2.0)
+                    alike = (rq > 0.5) & (rq < 2.0) & (aq > 0.3) & (aq < 3.0)
                     good &= alike | ~enough
                 n_rej = int((~good).sum())
                 flags[rows[~good]] |= REJECTED
