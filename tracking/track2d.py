@@ -72,7 +72,7 @@ class TrackerConfig:
     gate_px: float = 10.0
     gate_growth_px: float = 3.0
     max_gap: int = 30
-    roi_margin_px: float = 25.0
+    roi_margin_px: float = 8.0
     velocity_smoothing: float = 0.6
     radius_tolerance: float = 0.8
 
