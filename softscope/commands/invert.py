@@ -353,6 +353,9 @@ def _fmt_params(params: dict[str, Any] | None) -> str:
 
 
 def run(args: argparse.Namespace, ctx: Any) -> int:
+    if args.force is None:
+        ctx.info("softscope invert: no --force given: under displacement control the moduli's "
+                 "common scale is then not identifiable (only their ratios are)")
     bar = ctx.progress(total=args.budget, desc="invert", unit="sim")
 
     def on_progress(p: Any) -> None:
