@@ -540,7 +540,11 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
             radius = 2.0 * radius  # report ~ the visible radius (2 sigma)
     rms = np.sqrt(cost / Wt.sum(1))
     amp = theta[:, 5]
-    ok = (amp > 0) & np.isfinite(cov).all((1, 2)) & (detA > 0) & \
+    # a usable centre has a positive definite covariance of at most ~1 px
+    c_ok = (cov[:, 0, 0] > 0) & (cov[:, 1, 1] > 0) & \
+        (cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0] > 0) & \
+        (cov[:, 0, 0] < 1.0) & (cov[:, 1, 1] < 1.0)
+    ok = (amp > 0) & np.isfinite(cov).all((1, 2)) & c_ok & (detA > 0) & \
         (np.abs(theta[:, 0]) < half - 1) & (np.abs(theta[:, 1]) < half - 1) & \
         (radius > 0.3) & (radius < 3.0 * radius_px + 2) & (amp > 3 * rms)
     uv = np.stack([c[:, 0] + theta[:, 0], c[:, 1] + theta[:, 1]], 1)

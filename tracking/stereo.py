@@ -112,6 +112,11 @@ def triangulate_tracks(cameras: tuple[Camera, Camera], left: Tracks2D, right: Tr
     flags = (left.flags[:F] | right.flags[:F]).astype(np.uint8)
     one = ((left.flags[:F] & MISSED) > 0) ^ ((right.flags[:F] & MISSED) > 0)
     flags[one] |= ONE_VIEW
+    # A point whose information matrix is not positive definite has no usable covariance.
+    d = np.einsum("fpii->fpi", C)
+    badcov = np.isfinite(X[..., 0]) & ~(d > 0).all(-1)
+    C[badcov] = np.nan
+    flags[badcov] |= GROSS
     med = float(np.nanmedian(r)) if np.isfinite(r).any() else 0.0
     thr = gross_px if gross_px is not None else max(0.5, 6 * med)
     flags[r > thr] |= GROSS
