@@ -300,3 +300,12 @@ def test_two_rows_of_pins_are_refused_with_a_reason():
     X2 = np.concatenate([X, X + [0.0, 10.0, 0.0]])
     with pytest.raises(InputError, match="one row"):
         _check_one_row(ExperimentInfo(pins_X=X2, source="paper.toml"))
+
+
+def test_no_pin_gives_no_detection_and_no_usable_fit():
+    from tracking.detect import fit_pins
+
+    flat = 120 + np.random.default_rng(5).normal(0, 2.0, (120, 160)).astype(np.float32)
+    assert len(detect(flat, DetectorConfig(radius_px=3.0, polarity="dark"))) == 0
+    fit = fit_pins(flat, np.array([[80.0, 60.0], [40.0, 30.0]]), 3.0, "dark")
+    assert not fit.ok.any()
