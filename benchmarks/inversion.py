@@ -11,7 +11,9 @@ budget and batches of 10 simulations run on the same 2 worker processes. Peers m
 log10(chi2) (the log-scaled loss softscope's forest sees too); a failed simulation is told
 as the worst loss seen so far.
 
-Methods: softscope (inversion.optimize: RF-BO with MGF, then the least-squares polish),
+Methods: softscope (inversion.optimize: RF-BO with MGF, then the least-squares polish;
+``softscope@150`` the same with the budget of 150, whose polish starts earlier;
+``softscope-bo`` the forest BO alone, a scalar-loss optimiser like the peers),
 SMAC3 (HyperparameterOptimizationFacade: random forest + log EI), scikit-optimize
 ``forest_minimize``'s optimiser (``Optimizer(base_estimator="RF")``, batch by constant liar),
 Optuna TPE (constant liar), random search.
@@ -122,9 +124,9 @@ class Evaluator:
 
 
 # --------------------------------------------------------------------------- methods
-def run_softscope(ev: Evaluator, model, budget: int, seed: int) -> None:
+def run_softscope(ev: Evaluator, model, budget: int, seed: int, polish: bool = True) -> None:
     res = optimize(model, SPACE, ev.obs, budget=budget, batch_size=10, executor=ev.exe,
-                   seed=seed)
+                   seed=seed, polish=polish, identify=polish)
     done = sorted((t for t in res.trials if t.status != "pending"),
                   key=lambda t: (t.t_end or 0.0, t.trial_id))
     ev.history = [(dict(t.params), t.loss if t.status == "ok" else None) for t in done]
@@ -291,7 +293,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     mesh = tuple(int(v) for v in a.mesh.split(","))
     model, obs = make_problem(mesh)
     peers = available_peers()
-    methods = ["softscope"] + peers + ["random"]
+    # softscope-bo: the forest BO alone (no least-squares polish), a scalar-loss optimiser
+    # like the peers; the polish uses the residual vector, which the peers never see
+    methods = ["softscope", "softscope-bo"] + peers + ["random"]
     if budget > 150:
         # optimize() gives the polish min(25 (p + 1), 0.6 budget) and the BO the rest, so a
         # larger budget starts the polish later: show the 150 split as well
@@ -303,7 +307,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
           f"budget {budget}, batches of 10 on 2 worker processes, seed {a.seed}"
           + (f"; not installed: {', '.join(missing)}" if missing else ""))
     exe = make_executor(model, "processes", n_workers=2)
-    results: dict[str, tuple[int | None, str | None, float]] = {}
+    results: dict[str, tuple[int | None, str | None, float, float]] = {}
     try:
         list(exe.run([(0, {})]))   # start the workers before any clock runs
         for m in methods:
@@ -313,6 +317,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 run_softscope(ev, model, budget, a.seed)
             elif m == "softscope@150":
                 run_softscope(ev, model, 150, a.seed)
+            elif m == "softscope-bo":
+                run_softscope(ev, model, budget, a.seed, polish=False)
             elif m == "random":
                 run_random(ev, budget, a.seed)
             else:
@@ -320,14 +326,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     ev, budget, a.seed)
             wall = time.perf_counter() - t0
             n, kind = ev.sims_to_hit()
-            results[m] = (n, kind, wall)
             ok = [c for _, c in ev.history if c is not None]
             best = min(ok) if ok else float("nan")
+            results[m] = (n, kind, wall, best)
             extra = ""
-            if m.startswith("softscope"):
+            if m in ("softscope", "softscope@150"):
                 res = ev.result
                 extra = (f"; report: E_b {res.status['E_b']}, W {res.status['W']}"
-                         f" ({res.n_evaluations} simulations of {budget})")
+                         f" ({res.n_evaluations} simulations of "
+                         f"{150 if m == 'softscope@150' else budget})")
             print(f"  {m:13s}: {'not reached' if n is None else f'{n:4d} simulations'} to "
                   f"0.2 % on E_b, E_a, C - W{' (label-swapped beam)' if kind == 'swapped' else ''}"
                   f"; best chi2 {best:.3g} in {len(ev.history)}; {wall:.0f} s{extra}",
@@ -343,8 +350,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         best_peer = min(peer_hits, key=peer_hits.get)
         best_n: Any = peer_hits[best_peer]
     else:
+        # nobody reached it: the peer with the lowest chi2
         cands = [m for m in results if not m.startswith("softscope")]
-        best_peer, best_n = (cands[0] if cands else "none"), "none"
+        best_peer = min(cands, key=lambda m: results[m][3]) if cands else "none"
+        best_n = "none"
     n_soft = results.get("softscope", (None,))[0]
     print(f"inversion: case=4 sims_to_0.2pct={n_soft if n_soft is not None else 'none'} "
           f"best_peer={best_peer} best_peer_sims={best_n} "
