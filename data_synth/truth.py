@@ -89,7 +89,10 @@ def problem_from_scene(scene: Scene, mesh: tuple[int, int, int] | None = None,
         off = scene.effects["membrane_offset"]
         zb = zb + [off, off + scene.membrane.thickness_mm]
     times = scene.times
-    t_hist = np.linspace(0.0, max(scene.duration_s, times[-1]), 4 * len(times) + 2)
+    # the frame times themselves are in the history, so that the lift at a frame is the
+    # reported one exactly (a chord of the smoothstep would be a concealed actuator error)
+    t_hist = np.union1d(np.linspace(0.0, max(scene.duration_s, times[-1]), 4 * len(times) + 2),
+                        times)
     lift = scene.load.lift_mm(t_hist)
     defaults = {"E_b": scene.materials.E_b_pa}
     defaults.update(inc)
