@@ -394,11 +394,19 @@ class ForwardModel:
         p = self.problem
         real = np.asarray(p.lift_mm, float) * scale + offset
         self._retime(model, lambda v: History(tuple(p.lift_times), tuple(real * v)))
-        sol = model.solve_static(t_frames, keypoints=X, gravity_steps=p.gravity_steps,
-                                 tol=p.tol)
+        # substeps between frames so that no step moves the lift by more than 1/20 of its
+        # range (large steps cost Newton cut-backs); results are read at the frames
+        t_grid = [t_frames[0]]
+        step = max(np.ptp(real), 1e-9) / 20.0
+        for a, b in zip(t_frames[:-1], t_frames[1:]):
+            d = abs(np.interp(b, p.lift_times, real) - np.interp(a, p.lift_times, real))
+            n = max(1, int(np.ceil(d / step)))
+            t_grid.extend(np.linspace(a, b, n + 1)[1:])
+        sol = model.solve_static(np.asarray(t_grid), keypoints=X,
+                                 gravity_steps=p.gravity_steps, tol=p.tol)
         # pick the frames out of the solved times
         load = sol.stage == "load"
-        idx = np.searchsorted(sol.times[load], t_frames)
+        idx = np.clip(np.searchsorted(sol.times[load], t_frames - 1e-12), 0, load.sum() - 1)
         kp = sol.keypoints[load][idx]
         reac = {k: v[load][idx] for k, v in sol.reactions.items()}
         sol = dataclasses.replace(sol, keypoints=kp, reactions=reac, u=sol.u[load][idx])

@@ -188,7 +188,7 @@ def _inv3(f, out):
 
 @njit(cache=True, fastmath=True)
 def neo_hooke_mixed(u_e, dNdX, dV, volume, mu, bulk, p_geo, fe, Ke, g_out, theta_out,
-                    jmin_out, want_K, index, data, keep_Ke):
+                    jmin_out, want_K, index, data, keep_Ke, visco, H, gxi, Siso_out):
     """Fused kernel: decoupled Neo-Hookean (isochoric) + mean-dilatation volumetric part.
 
     Isochoric: psi = mu/2 (J^-2/3 I1 - 3). Per node a with reference gradient G_a, spatial
@@ -199,6 +199,12 @@ def neo_hooke_mixed(u_e, dNdX, dV, volume, mu, bulk, p_geo, fe, Ke, g_out, theta
     U = K/2 (theta - 1)^2) is K (theta - 1), and K/V g g^T is added.
     p_geo is the pressure iterate of the three-field Newton (FElupe's Q1/P0 iteration),
     which keeps Newton quadratic from a poor first guess.
+
+    ``visco``: Prony branches on the isochoric part (fem.materials.Viscoelastic). With the
+    history stress H (C, Q, 3, 3) (sum over branches of xi (xi Q^n - g S_iso^n)) and
+    gxi = sum g xi, the isochoric 2nd PK stress is (1 + gxi) S_iso + H: the force is
+    (1 + gxi) f_iso + F H : grad N and the tangent (1 + gxi) K_iso + d_ik G_a.H.G_b;
+    S_iso per point is written to Siso_out for the state update.
     """
     C, Q = dNdX.shape[0], dNdX.shape[1]
     F = np.empty((3, 3))
@@ -242,11 +248,37 @@ def neo_hooke_mixed(u_e, dNdX, dV, volume, mu, bulk, p_geo, fe, Ke, g_out, theta
                     FG[a, i] = acc_f
             cf = mu[c] * det ** (-2.0 / 3.0) * w
             wJ = w * det
+            if visco:
+                # S_iso = mu J^-2/3 (I - I1/3 C^-1), C^-1 = F^-1 F^-T
+                a_s = mu[c] * det ** (-2.0 / 3.0)
+                for I in range(3):
+                    for K in range(3):
+                        ci = 0.0
+                        for m in range(3):
+                            ci += Fi[I, m] * Fi[K, m]
+                        Siso_out[c, q, I, K] = a_s * ((1.0 if I == K else 0.0) - I1 / 3.0 * ci)
+                for i in range(3):  # (F H) : grad N
+                    for J in range(3):
+                        acc = 0.0
+                        for m in range(3):
+                            acc += F[i, m] * H[c, q, m, J]
+                        for a in range(8):
+                            fe[c, 3 * a + i] += w * acc * dNdX[c, q, a, J]
+                cf = cf * (1.0 + gxi)
             for a in range(8):
                 for i in range(3):
                     fe[c, 3 * a + i] += cf * (FG[a, i] - I1 / 3.0 * s[a, i])
                     g[3 * a + i] += wJ * s[a, i]
             v += wJ
+            if visco and want_K:
+                for a in range(8):
+                    for b in range(a, 8):
+                        gh = 0.0
+                        for J in range(3):
+                            for L in range(3):
+                                gh += dNdX[c, q, a, J] * H[c, q, J, L] * dNdX[c, q, b, L]
+                        for i in range(3):
+                            Kc[3 * a + i, 3 * b + i] += w * gh
             if want_K:
                 # block_ik = ck GG_ab d_ik + X_ai s_bk + Y_ai FG_bk + gm s_ak s_bi with
                 # X = bt s - 2/3 ck FG, Y = -2/3 ck s, bt = 2/9 ck I1 + pg, gm = ck I1/3 - pg

@@ -238,13 +238,20 @@ class SymmetricSolver:
         self.has_factor = True
         if self._banded is not None:
             try:
-                return self._banded.solve(data, b)
+                x = self._banded.solve(data, b)
+                self._indefinite = 0
+                self._last = "banded"
+                return x
             except NotPositiveDefinite:
-                # an indefinite tangent (buckling, a poor iterate): hand over for good
-                self._banded = None
-                self.backend = self.fallback
-                if self.fallback == "pardiso":
+                # an indefinite tangent (a poor iterate, buckling): this solve goes to the
+                # indefinite solver; after several in a row the banded one is dropped
+                self._indefinite = getattr(self, "_indefinite", 0) + 1
+                if self._indefinite >= 4:
+                    self._banded = None
+                    self.backend = self.fallback
+                if self.fallback == "pardiso" and self._pardiso is None:
                     self._pardiso = PardisoSymmetric(self.indptr, self.indices)
+        self._last = "pardiso" if self._pardiso is not None else "splu"
         if self._pardiso is not None:
             return self._pardiso.solve(data, b)
         U = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
@@ -257,8 +264,9 @@ class SymmetricSolver:
 
     def resolve(self, b: np.ndarray) -> np.ndarray:
         """Solve with the last factorization (a chord / modified-Newton step)."""
-        if self._banded is not None:
+        last = getattr(self, "_last", None)
+        if self._banded is not None and last == "banded":
             return self._banded.resolve(b)
-        if self._pardiso is not None:
+        if self._pardiso is not None and last != "splu":
             return self._pardiso.resolve(b)
         return self._lu.solve(b)

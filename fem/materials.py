@@ -243,6 +243,26 @@ class Viscoelastic(Material):
             factor += g * xi
         return S, factor * CCiso, Q_new, Siso
 
+    def _xi(self, dt: float) -> np.ndarray:
+        return np.array([np.exp(-dt / (2.0 * tau)) if np.isfinite(dt) else 0.0
+                         for _, tau in self.prony])
+
+    def history(self, Q_prev: np.ndarray, Siso_prev: np.ndarray, dt: float
+                ) -> tuple[np.ndarray, float]:
+        """History stresses H_i = xi_i (xi_i Q_i^n - g_i S_iso^n) (m, n, 3, 3) and
+        sum_i g_i xi_i over a step of ``dt`` s (the fused kernel's inputs)."""
+        xi = self._xi(dt)
+        g = np.array([p[0] for p in self.prony])
+        H = xi[:, None, None, None] * (xi[:, None, None, None] * Q_prev
+                                       - g[:, None, None, None] * Siso_prev[None])
+        return H, float(np.sum(g * xi))
+
+    def update(self, H: np.ndarray, Siso: np.ndarray, dt: float) -> np.ndarray:
+        """Branch stresses Q_i^{n+1} = H_i + g_i xi_i S_iso^{n+1}."""
+        xi = self._xi(dt)
+        g = np.array([p[0] for p in self.prony])
+        return H + (g * xi)[:, None, None, None] * Siso[None]
+
     def describe(self) -> dict:
         d = self.base.describe()
         d.update(model="Viscoelastic", base=type(self.base).__name__,

@@ -411,8 +411,11 @@ class Model:
         keep_Ke = want_K and self._keep_Ke
         aux = None
         new_state = None
-        if type(mat) is NeoHookean:
-            K = mat.bulk_modulus(E)
+        visco = isinstance(mat, Viscoelastic) and mat.n_branches > 0 \
+            and type(mat.base) is NeoHookean
+        if type(mat) is NeoHookean or visco:
+            nh = mat.base if visco else mat
+            K = nh.bulk_modulus(E)
             if p_geo is None:
                 F = kernels.deformation_gradient(u_e, geo.dNdX)
                 theta, jmin = kernels.cell_dilatation(F, geo.dV, geo.volume)
@@ -422,11 +425,21 @@ class Model:
             theta = np.empty(Cn)
             jmin = np.empty(Cn)
             Ke = np.zeros((Cn, 24, 24)) if keep_Ke else np.zeros((1, 24, 24))
-            kernels.neo_hooke_mixed(u_e, geo.dNdX, geo.dV, geo.volume, mat.shear_modulus(E),
+            if visco:
+                Hs, gxi = mat.history(state["Q"], state["Siso"], dt)
+                H = Hs.sum(axis=0).reshape(Cn, Q, 3, 3)
+                Siso = np.empty((Cn, Q, 3, 3))
+            else:
+                H, gxi, Siso = np.zeros((1, 1, 3, 3)), 0.0, np.zeros((1, 1, 3, 3))
+            kernels.neo_hooke_mixed(u_e, geo.dNdX, geo.dV, geo.volume, nh.shear_modulus(E),
                                     K, np.asarray(p_geo, float), fe, Ke, g, theta, jmin,
-                                    want_K, pat.index, data, keep_Ke)
+                                    want_K, pat.index, data, keep_Ke, visco, H, float(gxi),
+                                    Siso)
             self._check_jacobian(jmin)
             aux = (g, theta)
+            if visco:
+                Siso = Siso.reshape(-1, 3, 3)
+                new_state = {"Q": mat.update(Hs, Siso, dt), "Siso": Siso}
         else:
             Ke = np.zeros((Cn, 24, 24))
             F = kernels.deformation_gradient(u_e, geo.dNdX)
@@ -532,7 +545,7 @@ class Model:
                      gravity_steps: int = 5, tol: float = 1e-6, max_iter: int = 20,
                      max_cutbacks: int = 10, inertia: bool = False,
                      newmark: tuple[float, float] = (0.25, 0.5), damping: float = 0.0,
-                     predictor: bool | str = "extrapolate", extrapolation_order: int = 3,
+                     predictor: bool | str = "auto", extrapolation_order: int = 3,
                      callback=None) -> Solution:
         """Quasi-static Newton-Raphson at the given (increasing) times.
 
@@ -545,8 +558,14 @@ class Model:
         ``inertia=True`` solves the dynamic problem instead (implicit Newmark, see
         :meth:`solve_dynamic`).
         """
-        if predictor not in (True, False, "tangent", "extrapolate"):
-            raise InputError("predictor must be 'tangent', 'extrapolate' or False")
+        if predictor not in (True, False, "auto", "tangent", "extrapolate"):
+            raise InputError("predictor must be 'auto', 'tangent', 'extrapolate' or False")
+        if predictor == "auto":
+            # polynomial extrapolation along the load path is free and as good as the
+            # tangent predictor for rate-independent solids; with internal variables
+            # (viscoelasticity) the tangent predictor avoids poor guesses and cut-backs
+            rate = isinstance(self.material, Viscoelastic) and self.material.n_branches > 0
+            predictor = "tangent" if rate else "extrapolate"
         self._use_predictor = "tangent" if predictor is True else predictor
         self._extrap_order = int(extrapolation_order)
         times = np.asarray(times, float).ravel()

@@ -147,3 +147,22 @@ def test_bad_material_parameters_are_clear():
         Model(mesh, NeoHookean(), E=-5.0)
     with pytest.raises(InputError, match="increasing"):
         History((0.0, 0.0), (0.0, 1.0))
+
+
+def test_fused_viscoelastic_kernel_matches_generic_path():
+    """The fused Prony kernel and the numpy path give the same history to round-off."""
+    from fem import History, Viscoelastic
+
+    def run(base):
+        mesh = box_mesh(4, 2, 1, 3, 2, 2)
+        m = Model(mesh, Viscoelastic(base, prony=((0.8, 0.3), (0.4, 2.0))), E=2e3)
+        m.add_region(Box(center_x=3, half_x=1), E=5e4)
+        m.clamp("x0")
+        m.prescribe("x1", ux=0.4, uz=0.8, history=History((0, 0.2, 3.0), (0, 1, 1)))
+        sol = m.solve_static(np.linspace(0.05, 3.0, 12), keypoints=[[2, 1, 0.5]])
+        return sol.keypoints, sol.reactions["prescribed:x1"]
+
+    kp1, f1 = run(NeoHookean())
+    kp2, f2 = run(_GenericNeoHookean())
+    np.testing.assert_allclose(kp1, kp2, atol=1e-9)
+    np.testing.assert_allclose(f1, f2, rtol=1e-7, atol=1e-12)
