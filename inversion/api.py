@@ -290,7 +290,10 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         # budget is left, restart from the next distinct good point; keep the best.
         if polish and p and polish_budget > 0:
             evaluate, counter = runner.evaluator("polish")
-            cap = min(polish_budget, budget - runner.n_done)
+            # the polish counter counts this phase's trials, the journal's earlier ones
+            # included (on resume): cap it against the trials of the other phases only
+            others = sum(1 for t in opt.trials if t.phase not in ("polish", "scan"))
+            cap = min(polish_budget, budget - others)
             starts = _diverse_starts(bo_trials, space, polish_starts)
             dof = max(obs.n_observed - p, 1)
             results = []
@@ -330,7 +333,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
 
                 report = analyze(space, z_best, jac, r_best, active,
                                  scan=scan_chi2 if scan else None, trials=lambda: opt.trials,
-                                 scan_budget=max(budget - runner.n_done, 0))
+                                 scan_budget=max(budget - sum(
+                                     1 for t in opt.trials if t.phase != "scan"), 0))
         trials = tuple(opt.trials)
         best_tid = next((t.trial_id for t in trials if np.asarray(t.z).tobytes()
                          == np.asarray(z_best).tobytes() and t.status == "ok"), best.trial_id)

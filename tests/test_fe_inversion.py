@@ -284,9 +284,6 @@ def test_invert_refuses_an_existing_journal_without_resume(cli_case, cli_run, ca
     assert "journal.sqlite exists: pass --resume" in capsys.readouterr().err
 
 
-@pytest.mark.xfail(strict=True, reason="inversion.optimize: resuming a finished run skips the "
-                   "polish (api.py caps it at budget - runner.n_done, which already counts "
-                   "the journal's polish trials) and reports the BO best instead")
 def test_invert_resume_of_a_finished_run_simulates_nothing_and_reports_the_same(cli_case,
                                                                                cli_run):
     import json
