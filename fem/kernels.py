@@ -107,20 +107,7 @@ def volumetric_force_stiffness(F, dNdX, dV, volume, p_force, p_geo, ddU, fe, Ke,
         g[:] = 0.0
         p = p_geo[c]
         for q in range(Q):
-            f = F[c, q]
-            det = (f[0, 0] * (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1])
-                   - f[0, 1] * (f[1, 0] * f[2, 2] - f[1, 2] * f[2, 0])
-                   + f[0, 2] * (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]))
-            inv = 1.0 / det
-            Finv[0, 0] = (f[1, 1] * f[2, 2] - f[1, 2] * f[2, 1]) * inv
-            Finv[0, 1] = (f[0, 2] * f[2, 1] - f[0, 1] * f[2, 2]) * inv
-            Finv[0, 2] = (f[0, 1] * f[1, 2] - f[0, 2] * f[1, 1]) * inv
-            Finv[1, 0] = (f[1, 2] * f[2, 0] - f[1, 0] * f[2, 2]) * inv
-            Finv[1, 1] = (f[0, 0] * f[2, 2] - f[0, 2] * f[2, 0]) * inv
-            Finv[1, 2] = (f[0, 2] * f[1, 0] - f[0, 0] * f[1, 2]) * inv
-            Finv[2, 0] = (f[1, 0] * f[2, 1] - f[1, 1] * f[2, 0]) * inv
-            Finv[2, 1] = (f[0, 1] * f[2, 0] - f[0, 0] * f[2, 1]) * inv
-            Finv[2, 2] = (f[0, 0] * f[1, 1] - f[0, 1] * f[1, 0]) * inv
+            det = _inv3(F[c, q], Finv)
             # spatial gradients dN/dx = dN/dX F^-1
             for a in range(8):
                 for i in range(3):

@@ -20,7 +20,8 @@ from .executors import make_executor
 from .identifiability import SCAN_FRACTIONS, IdentifiabilityReport, analyze
 from .observations import Observations, PredictionError
 from .optimizer import BayesOptimizer
-from .polish import finite_difference_jacobian, polish as run_polish
+from .polish import (central_difference_jacobian, finite_difference_jacobian,
+                     polish as run_polish)
 from .result import InversionResult
 from .space import Space
 from .trials import Trial
@@ -250,7 +251,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         raise InputError(f"polish_budget must be in [0, budget], got {polish_budget}")
     n_scan_dirs = min(p, 2)
     scan_reserve = (2 * len(SCAN_FRACTIONS) * n_scan_dirs) if (identify and scan) else 0
-    jac_reserve = (p if identify else 0)
+    jac_reserve = (2 * p if identify else 0)
     n_bo = budget - (polish_budget if polish else 0) - scan_reserve - jac_reserve
 
     opt = BayesOptimizer(space, acquisition=acquisition, batch_size=batch_size,
@@ -321,6 +322,15 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         report: IdentifiabilityReport | None = None
         if identify and p:
             evaluate, counter = runner.evaluator("scan")
+            # a central-difference Jacobian for the report when the budget allows (it keeps
+            # equivalences exact where the model is only piecewise smooth); else the polish's
+            left = budget - sum(1 for t in opt.trials if t.phase != "scan")
+            if left >= 2 * p:
+                try:
+                    jac, _ = central_difference_jacobian(evaluate, z_best, active, space.lower,
+                                                         space.upper, rel_step, r0=r_best)
+                except RuntimeError as e:
+                    message += f"; central Jacobian at the optimum failed: {e}"
             if jac is None and budget - runner.n_done >= p:
                 try:
                     jac, _ = finite_difference_jacobian(evaluate, z_best, active, space.lower,

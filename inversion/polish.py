@@ -67,6 +67,47 @@ def _steps(z: np.ndarray, active: np.ndarray, lower: np.ndarray, upper: np.ndarr
     return np.where(za + h > upper[active], -h, h)
 
 
+def central_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.ndarray,
+                                lower: np.ndarray, upper: np.ndarray, rel_step: float = 1e-6,
+                                r0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference Jacobian (one batch of 2p simulations, + the centre if not given).
+
+    For the identifiability report: where the model is only piecewise smooth in a
+    parameter (an inclusion edge on a node plane, whose volume fraction has a kink), the two
+    one-sided slopes differ, and forward differences make two exactly equivalent
+    parameters (C and W of a box touching the end) look independent. The central
+    difference averages the slopes and keeps the equivalence exact. A coordinate at a
+    bound falls back to the one-sided step inward.
+    """
+    h = rel_step * (upper[active] - lower[active])
+    pts = [] if r0 is not None else [z]
+    plan = []
+    for k, j in enumerate(active):
+        up = z[j] + h[k] <= upper[j]
+        dn = z[j] - h[k] >= lower[j]
+        zp, zm = z.copy(), z.copy()
+        zp[j] += h[k] if up else 0.0
+        zm[j] -= h[k] if dn else 0.0
+        plan.append((up, dn))
+        pts += [zp, zm]
+    res = evaluate(pts)
+    if r0 is None:
+        r0, res = res[0], res[1:]
+    if r0 is None:
+        raise RuntimeError("the simulation at the Jacobian centre failed")
+    J = np.empty((r0.size, len(active)))
+    for k, (up, dn) in enumerate(plan):
+        rp, rm = res[2 * k], res[2 * k + 1]
+        if rp is None and rm is None:
+            raise RuntimeError(f"finite-difference column {active[k]} failed both ways")
+        if rp is None or not up:
+            rp, up = r0, False
+        if rm is None or not dn:
+            rm, dn = r0, False
+        J[:, k] = (rp - rm) / (h[k] * (int(up) + int(dn)))
+    return J, r0
+
+
 def finite_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.ndarray,
                                lower: np.ndarray, upper: np.ndarray, rel_step: float = 1e-6,
                                r0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
