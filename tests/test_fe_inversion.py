@@ -320,3 +320,18 @@ def test_invert_command_input_errors_name_the_file_and_line(cli_case, tmp_path, 
     assert main(base + ["--observed", str(bad)]) == 2
     assert "missing column(s) z_mm" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()           # nothing written for a user mistake
+
+
+def test_case4_on_the_papers_mesh_with_the_edge_on_a_node_plane():
+    """The paper's 20 x 6 x 4 mesh puts the box edge x = 30 on a node plane, where the
+    volume fraction has a kink: the identifiability Jacobian (central differences) must
+    still report C and W as not identifiable and C - W = 30 as what is measured."""
+    model = _model(mesh=(20, 6, 4))
+    res = optimize(model, Space(MODULI + BOX), _observations(model), budget=150,
+                   batch_size=10, n_workers=2, seed=0)
+    b = res.best_params
+    assert res.n_evaluations <= 150
+    assert rel(b["E_b"], 1e3) < 2e-3 and rel(b["E_a"], 1e6) < 2e-3
+    assert rel(b["C"] - b["W"], 30.0) < 2e-3
+    assert res.status["C"] == res.status["W"] == "not identifiable"
+    assert "C - W = 30" in res.summary()
