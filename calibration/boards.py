@@ -242,18 +242,7 @@ class BoardSpec:
     @classmethod
     def read(cls, path: str | Path) -> "BoardSpec":
         path = Path(path)
-        try:
-            text = path.read_text()
-        except FileNotFoundError:
-            raise InputError(f"{path}: no such board file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"{path}: cannot read the board file ({exc})") from None
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") \
-                from None
-        return cls.from_dict(d, where=str(path))
+        return cls.from_dict(read_json(path, "board file"), where=str(path))
 
 
 def _dictionary_size(name: str) -> int:
@@ -523,3 +512,17 @@ def _charuco_spacing(ids: np.ndarray, corners: np.ndarray, board: BoardSpec) -> 
          and i + 1 in pos]
     d += [np.linalg.norm(pos[i + nx] - c) for i, c in pos.items() if i + nx in pos]
     return float(np.median(d)) if d else _median_spacing(corners)
+
+
+def read_json(path: Path, what: str = "file") -> Any:
+    """A JSON file's content; InputError naming the file for every way it can fail."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such {what}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read the {what} ({exc})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None

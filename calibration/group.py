@@ -210,13 +210,9 @@ class CameraGroup:
             return cls.from_opencv_yaml(path)
         if suffix == ".toml":
             return cls.from_aniposelib_toml(path)
-        text = _read_text(path)
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") \
-                from None
-        return cls.from_dict(d, where=str(path))
+        from calibration.boards import read_json
+
+        return cls.from_dict(read_json(path), where=str(path))
 
     # ------------------------------------------------------------------ OpenCV YAML
     def to_opencv_yaml(self, path: str | Path, rectify: bool = True) -> Path:
