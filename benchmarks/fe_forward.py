@@ -17,6 +17,13 @@ max_keypoint_diff_mm=<d>``.
 
 from __future__ import annotations
 
+import os as _os
+import sys as _sys
+
+# the project root first: benchmarks/calibration.py, tracking.py and inversion.py would
+# otherwise shadow the packages of the same names
+_sys.path.insert(0, _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__))))
+
 import os
 
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):

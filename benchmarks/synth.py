@@ -10,6 +10,13 @@ Prints the seconds per stage and the frame pairs per second. Target: under 60 s 
 
 from __future__ import annotations
 
+import os as _os
+import sys as _sys
+
+# the project root first: benchmarks/calibration.py, tracking.py and inversion.py would
+# otherwise shadow the packages of the same names
+_sys.path.insert(0, _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__))))
+
 import argparse
 import json
 import shutil
