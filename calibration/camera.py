@@ -150,8 +150,8 @@ class Camera:
     def undistort_normalized(self, uv: np.ndarray, iterations: int = 20) -> np.ndarray:
         """Pixels (..., 2) to ideal normalised coordinates (..., 2) (inverse of the model).
 
-        Newton iterations on the distortion model; exact to ~1e-12 inside the image for
-        realistic lenses.
+        Newton iterations with the analytic Jacobian of the distortion model; exact to
+        ~1e-14 inside the image for realistic lenses (a few iterations).
         """
         uv = _as_points(uv, 2, "uv")
         K = self.K
@@ -159,18 +159,29 @@ class Camera:
         xd = (uv[..., 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
         target = np.stack([xd, yd], axis=-1)
         x = target.copy()
-        eps = 1e-7
+        k1, k2, p1, p2, k3, k4, k5, k6 = self.dist
         for _ in range(iterations):
-            f = self.distort(x) - target
-            # 2x2 Jacobian by central differences, vectorised.
-            fx = (self.distort(x + [eps, 0]) - self.distort(x - [eps, 0])) / (2 * eps)
-            fy = (self.distort(x + [0, eps]) - self.distort(x - [0, eps])) / (2 * eps)
-            a, b, c, d = fx[..., 0], fy[..., 0], fx[..., 1], fy[..., 1]
+            # Newton with the analytic 2x2 Jacobian of the Brown/rational model
+            u, v = x[..., 0], x[..., 1]
+            r2 = u * u + v * v
+            num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+            rad = num / den
+            dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d num / d r2
+            dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+            drad = (dnum * den - num * dden) / (den * den)  # d rad / d r2
+            fx = u * rad + 2 * p1 * u * v + p2 * (r2 + 2 * u * u) - target[..., 0]
+            fy = v * rad + p1 * (r2 + 2 * v * v) + 2 * p2 * u * v - target[..., 1]
+            a = rad + 2 * u * u * drad + 2 * p1 * v + 6 * p2 * u
+            b = 2 * u * v * drad + 2 * p1 * u + 2 * p2 * v
+            c = 2 * u * v * drad + 2 * p1 * u + 2 * p2 * v
+            d = rad + 2 * v * v * drad + 6 * p1 * v + 2 * p2 * u
             det = a * d - b * c
-            dx = (d * f[..., 0] - b * f[..., 1]) / det
-            dy = (-c * f[..., 0] + a * f[..., 1]) / det
-            x = x - np.stack([dx, dy], axis=-1)
-            if np.nanmax(np.abs(f), initial=0.0) < 1e-14:
+            dx = (d * fx - b * fy) / det
+            dy = (-c * fx + a * fy) / det
+            x = np.stack([u - dx, v - dy], axis=-1)
+            if np.nanmax(np.abs(dx), initial=0.0) < 1e-15 and \
+                    np.nanmax(np.abs(dy), initial=0.0) < 1e-15:
                 break
         return x
 
