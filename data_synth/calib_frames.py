@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from numba import njit
 
 from calibration.boards import BoardSpec
 from calibration.camera import Camera, look_at, rodrigues, rotation_to_rvec
@@ -218,17 +219,35 @@ def _normalized_grid(cam: Camera, supersample: int) -> np.ndarray:
 
 def _board_values(x: np.ndarray, Hinv: np.ndarray, tex: _BoardTexture, background: float
                   ) -> np.ndarray:
-    """Board brightness (0..1) seen along normalised rays ``x`` (..., 2)."""
-    hx = Hinv[0, 0] * x[..., 0] + Hinv[0, 1] * x[..., 1] + Hinv[0, 2]
-    hy = Hinv[1, 0] * x[..., 0] + Hinv[1, 1] * x[..., 1] + Hinv[1, 2]
-    hw = Hinv[2, 0] * x[..., 0] + Hinv[2, 1] * x[..., 1] + Hinv[2, 2]
-    # the ray meets the plane in front of the camera where the homogeneous scale (the
-    # reciprocal of the ray parameter) is positive
-    front = hw > 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        bx = np.where(front, hx / hw, -1e9)
-        by = np.where(front, hy / hw, -1e9)
-    return tex.lookup(bx, by, background)
+    """Board brightness (0..1) seen along normalised rays ``x`` (..., 2).
+
+    The ray meets the plane in front of the camera where the homogeneous scale (the
+    reciprocal of the ray parameter) is positive; the texel is the nearest one (the same
+    arithmetic as :meth:`_BoardTexture.lookup`, compiled: one pass, no temporaries)."""
+    flat = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 2)
+    out = _board_values_kernel(flat, np.ascontiguousarray(Hinv, dtype=np.float64), tex.img,
+                               float(tex.ppm), float(tex.offset_mm), np.float32(background))
+    return out.reshape(x.shape[:-1])
+
+
+@njit(cache=True)
+def _board_values_kernel(x, Hinv, img, ppm, offset, background):
+    n = x.shape[0]
+    h, w = img.shape
+    out = np.empty(n, np.float32)
+    for k in range(n):
+        u, v = x[k, 0], x[k, 1]
+        hw = Hinv[2, 0] * u + Hinv[2, 1] * v + Hinv[2, 2]
+        val = background
+        if hw > 0:
+            bx = (Hinv[0, 0] * u + Hinv[0, 1] * v + Hinv[0, 2]) / hw
+            by = (Hinv[1, 0] * u + Hinv[1, 1] * v + Hinv[1, 2]) / hw
+            tx = np.floor((bx + offset) * ppm)
+            ty = np.floor((by + offset) * ppm)
+            if tx >= 0 and ty >= 0 and tx < w and ty < h:
+                val = img[int(ty), int(tx)]
+        out[k] = val
+    return out
 
 
 def _affine_fit(s: int) -> tuple[np.ndarray, np.ndarray]:
