@@ -69,16 +69,9 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
     overrides = _overrides(args.set_)
     membrane = False if args.no_membrane else None
     scene = scene_from_name(args.scene, overrides, membrane=membrane, stiff_box=args.stiff_box)
-    mesh = None
-    if args.mesh:
-        try:
-            mesh = tuple(int(v) for v in args.mesh.split(","))
-            if len(mesh) != 3 or min(mesh) < 1:
-                raise ValueError
-        except ValueError:
-            raise InputError(f"--mesh {args.mesh!r}: expected three positive integers "
-                             "NX,NY,NZ") from None
-    fm = ForwardModel(problem_from_scene(scene, mesh))
+    from softscope.commands.invert import _mesh
+
+    fm = ForwardModel(problem_from_scene(scene, _mesh(args.mesh)))
     params = _parse_params(args.param)
     full = fm.parameters(params)
     ctx.info(f"solving {scene.name}: {fm.mesh().n_cells} hex8 cells, "
