@@ -37,44 +37,75 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--export-toml", metavar="F", help="also write aniposelib TOML")
 
 
-def run(args: argparse.Namespace, ctx: Any) -> int:
+def calibrate_files(left: str | Path, right: str | Path, board: str | Path, out: str | Path, *,
+                    rational: bool = False, every: int = 1, min_corners: int = 8,
+                    refine: str = "saddle", export_yaml: str | Path | None = None,
+                    export_toml: str | Path | None = None, progress: Any = None,
+                    detail: Any = None) -> tuple[dict[str, Any], str]:
+    """Calibrate a stereo pair from board images/videos and write ``out`` (softscope JSON).
+
+    The Python form of ``softscope calibrate`` (same parameters). ``progress(iterable,
+    total=None)`` wraps the per-pair loop; ``detail(str)`` receives per-pair lines.
+
+    Returns
+    -------
+    (report, text): the calibration report (also saved in ``out``) and the printed summary.
+    """
     from calibration.boards import BoardSpec, detect_board
     from calibration.calibrate import calibrate_stereo
     from calibration.sources import load_item, pair_sources
     from softscope.errors import InputError
 
-    if args.every < 1:
-        raise InputError(f"--every must be >= 1, got {args.every}")
-    board = BoardSpec.read(args.board)
-    pairs = pair_sources(args.left, args.right, every=args.every)
-    ctx.info(f"{len(pairs)} image pairs; detecting the {board.type} board "
-             f"({board.squares_x} x {board.squares_y} squares)")
-    left, right, names = [], [], []
-    for name, li, ri in ctx.progress(pairs, desc="detect", unit="pair"):
-        for item, out in ((li, left), (ri, right)):
-            out.append(detect_board(load_item(item), board, refine=args.refine))
+    if every < 1:
+        raise InputError(f"--every must be >= 1, got {every}")
+    board_spec = BoardSpec.read(board)
+    pairs = pair_sources(left, right, every=every)
+    lefts, rights, names = [], [], []
+    it = progress(pairs, total=len(pairs)) if progress else pairs
+    for name, li, ri in it:
+        for item, acc in ((li, lefts), (ri, rights)):
+            acc.append(detect_board(load_item(item), board_spec, refine=refine))
         names.append(name)
-        ctx.detail(f"  {name}: left {len(left[-1]) if left[-1] else 0} corners, "
-                   f"right {len(right[-1]) if right[-1] else 0} corners")
-    if not any(d is not None for d in left):
-        raise InputError(f"{args.left}: the board ({args.board}) was not found in any image")
-    if not any(d is not None for d in right):
-        raise InputError(f"{args.right}: the board ({args.board}) was not found in any image")
-    calib = calibrate_stereo(left, right, board, rational=args.rational,
-                             min_corners=args.min_corners, view_names=names)
+        if detail:
+            detail(f"  {name}: left {len(lefts[-1]) if lefts[-1] else 0} corners, "
+                   f"right {len(rights[-1]) if rights[-1] else 0} corners")
+    if not any(d is not None for d in lefts):
+        raise InputError(f"{left}: the board ({board}) was not found in any image")
+    if not any(d is not None for d in rights):
+        raise InputError(f"{right}: the board ({board}) was not found in any image")
+    calib = calibrate_stereo(lefts, rights, board_spec, rational=rational,
+                             min_corners=min_corners, view_names=names)
     group = calib.group()
     report = calib.report()
-    report.update(board=board.to_dict(), left_source=str(args.left),
-                  right_source=str(args.right), pairs=len(pairs))
-    out = Path(args.out)
+    report.update(board=board_spec.to_dict(), left_source=str(left),
+                  right_source=str(right), pairs=len(pairs))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     group.save(out, extra={"report": report})
     files = {"calibration": str(out)}
-    if args.export_yaml:
-        files["opencv_yaml"] = str(group.to_opencv_yaml(args.export_yaml))
-    if args.export_toml:
-        files["aniposelib_toml"] = str(group.to_aniposelib_toml(args.export_toml))
+    if export_yaml:
+        Path(export_yaml).parent.mkdir(parents=True, exist_ok=True)
+        files["opencv_yaml"] = str(group.to_opencv_yaml(export_yaml))
+    if export_toml:
+        Path(export_toml).parent.mkdir(parents=True, exist_ok=True)
+        files["aniposelib_toml"] = str(group.to_aniposelib_toml(export_toml))
     report["files"] = files
-    ctx.emit(report, text=_summary(calib, files, len(pairs)))
+    return report, _summary(calib, files, len(pairs))
+
+
+def run(args: argparse.Namespace, ctx: Any) -> int:
+    from calibration.boards import BoardSpec
+
+    board = BoardSpec.read(args.board)
+    ctx.info(f"detecting the {board.type} board ({board.squares_x} x {board.squares_y} "
+             f"squares) in {args.left} and {args.right}")
+    report, text = calibrate_files(
+        args.left, args.right, args.board, args.out, rational=args.rational, every=args.every,
+        min_corners=args.min_corners, refine=args.refine, export_yaml=args.export_yaml,
+        export_toml=args.export_toml, detail=ctx.detail,
+        progress=lambda it, total=None: ctx.progress(it, total=total, desc="detect",
+                                                     unit="pair"))
+    ctx.emit(report, text=text)
     return 0
 
 
