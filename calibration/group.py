@@ -192,11 +192,11 @@ class CameraGroup:
 
     def save(self, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
         """Write softscope JSON (``extra`` adds top-level keys, e.g. a calibration report)."""
-        path = Path(path)
+        path = writable_path(path)
         d = self.to_dict()
         if extra:
             d.update(extra)
-        path.write_text(json.dumps(d, indent=2, default=_plain) + "\n")
+        _write(path, (json.dumps(d, indent=2, default=_plain) + "\n").encode())
         return path
 
     dump = save  # aniposelib's name
@@ -229,7 +229,7 @@ class CameraGroup:
         E = Tx @ R
         F = np.linalg.inv(c2.K).T @ E @ np.linalg.inv(c1.K)
         F = F / F[2, 2] if abs(F[2, 2]) > 1e-15 else F
-        path = Path(path)
+        path = writable_path(path)
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
         if not fs.isOpened():
             raise InputError(f"{path}: cannot open for writing")
@@ -328,8 +328,8 @@ class CameraGroup:
                 "translation": [float(v) for v in c.t],
             }
         d["metadata"] = {k: _plain(v) for k, v in self.metadata if _tomlable(_plain(v))}
-        path = Path(path)
-        path.write_bytes(tomli_w.dumps(d).encode())
+        path = writable_path(path)
+        _write(path, tomli_w.dumps(d).encode())
         return path
 
     @classmethod
@@ -373,6 +373,25 @@ def _natural(k: str) -> tuple:
     import re
 
     return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", k))
+
+
+def writable_path(path: str | Path) -> Path:
+    """``path`` with its parent folders created; InputError naming it if that fails."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, expected a file name to write")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot create its folder ({exc.strerror or exc})") from None
+    return path
+
+
+def _write(path: Path, data: bytes) -> None:
+    try:
+        path.write_bytes(data)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write ({exc.strerror or exc})") from None
 
 
 def _read_text(path: Path) -> str:

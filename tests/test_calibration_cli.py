@@ -22,10 +22,11 @@ def seqdir(tmp_path_factory):
 
 
 def test_calibrate_folders_summary_and_exports(seqdir, tmp_path, capsys):
-    out = tmp_path / "calib.json"
+    out = tmp_path / "sub" / "dir" / "calib.json"      # folders that do not exist yet
     rc = main(["calibrate", "--left", str(seqdir / "left"), "--right", str(seqdir / "right"),
                "--board", str(seqdir / "board.json"), "--out", str(out), "--export-yaml",
-               str(tmp_path / "s.yml"), "--export-toml", str(tmp_path / "s.toml"), "-q"])
+               str(tmp_path / "y" / "s.yml"), "--export-toml", str(tmp_path / "t" / "s.toml"),
+               "-q"])
     assert rc == 0
     rc = main(["calibrate", "--left", str(seqdir / "left"), "--right", str(seqdir / "right"),
                "--board", str(seqdir / "board.json"), "--out", str(out)])
@@ -37,7 +38,7 @@ def test_calibrate_folders_summary_and_exports(seqdir, tmp_path, capsys):
 
     g = CameraGroup.load(out)
     assert abs(g.baseline_mm - 200.0) < 0.5
-    for f in ("s.yml", "s.toml"):
+    for f in ("y/s.yml", "t/s.toml"):
         assert abs(CameraGroup.load(tmp_path / f).baseline_mm - 200.0) < 0.5
     report = json.loads(out.read_text())["report"]
     assert report["stereo_rms_px"] < 0.1
@@ -116,3 +117,9 @@ def test_errors_are_one_line_naming_the_file(seqdir, tmp_path, capsys):
     rc = main(["calibrate", "--left", str(tmp_path / "nope"), "--right", str(seqdir / "right"),
                "--board", board, "--out", str(tmp_path / "o.json")])
     assert rc == 2 and "nope" in _err(capsys)
+    # --out under a regular file: one line naming it, no traceback
+    (tmp_path / "afile").write_text("x")
+    rc = main(["calibrate", "--left", str(seqdir / "left"), "--right", str(seqdir / "right"),
+               "--board", board, "--out", str(tmp_path / "afile" / "o.json")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "afile" in err and "Traceback" not in err

@@ -128,7 +128,14 @@ class TrackResult:
 
     def write(self, out_dir: str | Path) -> dict[str, Path]:
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):
+            raise InputError(f"{out}: exists and is not a folder (--out names the output "
+                             "folder)") from None
+        except OSError as exc:
+            raise InputError(f"{out}: cannot create the output folder "
+                             f"({exc.strerror or exc})") from None
         files = {"csv": self.write_csv(out / "trajectories.csv"),
                  "npz": self.write_npz(out / "trajectories.npz")}
         (out / "tracking_summary.json").write_text(

@@ -53,11 +53,15 @@ def calibrate_files(left: str | Path, right: str | Path, board: str | Path, out:
     """
     from calibration.boards import BoardSpec, detect_board
     from calibration.calibrate import calibrate_stereo
+    from calibration.group import writable_path
     from calibration.sources import load_item, pair_sources
     from softscope.errors import InputError
 
     if every < 1:
         raise InputError(f"--every must be >= 1, got {every}")
+    for target in (out, export_yaml, export_toml):
+        if target:
+            writable_path(target)   # parents created now: no calibration lost to a bad path
     board_spec = BoardSpec.read(board)
     pairs = pair_sources(left, right, every=every)
     lefts, rights, names = [], [], []
@@ -80,14 +84,11 @@ def calibrate_files(left: str | Path, right: str | Path, board: str | Path, out:
     report.update(board=board_spec.to_dict(), left_source=str(left),
                   right_source=str(right), pairs=len(pairs))
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     group.save(out, extra={"report": report})
     files = {"calibration": str(out)}
     if export_yaml:
-        Path(export_yaml).parent.mkdir(parents=True, exist_ok=True)
         files["opencv_yaml"] = str(group.to_opencv_yaml(export_yaml))
     if export_toml:
-        Path(export_toml).parent.mkdir(parents=True, exist_ok=True)
         files["aniposelib_toml"] = str(group.to_aniposelib_toml(export_toml))
     report["files"] = files
     return report, _summary(calib, files, len(pairs))
