@@ -189,7 +189,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         the observations' block order) or ``-> dict[block name, ndarray]``. An exception or
         NaN output is a failed simulation (recorded, not fatal).
     space : Space
-        Parameters and bounds (log10 search coordinates for log parameters).
+        Parameters and bounds (log10 search coordinates for log parameters) and its
+        constraints (only points satisfying them are simulated).
     observations : Observations or (y, sigma)
         Measured values and their standard deviations.
     budget : int
@@ -259,6 +260,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                          meta={"observations": obs.fingerprint()}, **optimizer_options)
     # a small budget still completes the initial design; the later phases take what is left
     n_bo = min(max(n_bo, opt.n_initial), budget)
+    feasible = space.feasible if space.constraints else None
     exe = make_executor(simulate, executor, n_workers=n_workers, timeout=timeout)
     own = exe is not executor
     runner = Runner(opt, exe, obs, budget, callback)
@@ -307,7 +309,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                     more = i < len(starts) - 1
                     results.append(run_polish(evaluate, z0, active, space.lower, space.upper,
                                               left, rel_step=rel_step, counter=counter,
-                                              stall_window=stall_window if more else 0))
+                                              stall_window=stall_window if more else 0,
+                                              feasible=feasible))
                     if good_fit is not None and min(r.loss for r in results) / dof <= good_fit:
                         break
                 if results:
@@ -321,20 +324,31 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         # 4. identifiability
         report: IdentifiabilityReport | None = None
         if identify and p:
-            evaluate, counter = runner.evaluator("scan")
+            evaluate_all, counter = runner.evaluator("scan")
+
+            def evaluate(Z: Sequence[np.ndarray]) -> list:
+                # a point outside the space's constraints is not simulated (the scan ends
+                # there, as at a failed simulation)
+                Z = list(Z)
+                ok = [feasible is None or feasible(z) for z in Z]
+                got = iter(evaluate_all([z for z, f in zip(Z, ok) if f]) if any(ok) else [])
+                return [next(got) if f else None for f in ok]
+
             # a central-difference Jacobian for the report when the budget allows (it keeps
             # equivalences exact where the model is only piecewise smooth); else the polish's
             left = budget - sum(1 for t in opt.trials if t.phase != "scan")
             if left >= 2 * p:
                 try:
                     jac, _ = central_difference_jacobian(evaluate, z_best, active, space.lower,
-                                                         space.upper, rel_step, r0=r_best)
+                                                         space.upper, rel_step, r0=r_best,
+                                                         feasible=feasible)
                 except RuntimeError as e:
                     message += f"; central Jacobian at the optimum failed: {e}"
             if jac is None and budget - runner.n_done >= p:
                 try:
                     jac, _ = finite_difference_jacobian(evaluate, z_best, active, space.lower,
-                                                        space.upper, rel_step, r0=r_best)
+                                                        space.upper, rel_step, r0=r_best,
+                                                        feasible=feasible)
                 except RuntimeError as e:
                     message += f"; Jacobian at the optimum failed: {e}"
             if jac is not None:

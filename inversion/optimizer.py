@@ -332,26 +332,32 @@ class BayesOptimizer:
         U = np.concatenate([U_rand, pert.reshape(-1, d)])
         Z = sp.snap(sp.from_unit(np.clip(U, 0.0, 1.0)))
         mu, sd = model.predict(Z)
+        feas = sp.feasible(Z)
         crits = self._criteria(q, rng)
         chosen: list[np.ndarray] = []
         taken_u = sp.to_unit(taken) if len(taken) else np.zeros((0, d))
         # local refinement: every criterion's incumbent is perturbed at shrinking scales;
         # all criteria share one vectorised prediction per round
         vals = np.stack([c(mu, sd) for c in crits])  # (q, m)
+        vals[:, ~feas] = -np.inf  # the space's constraints: never propose outside them
         inc = Z[np.argmax(vals, axis=1)]
         inc_val = vals.max(axis=1)
         for scale in (0.02, 0.005, 0.001):
             P = sp.to_unit(inc)[:, None, :] + scale * rng.standard_normal((q, self.n_refine, d))
             Zr = sp.snap(sp.from_unit(np.clip(P, 0.0, 1.0)).reshape(q * self.n_refine, d))
             mr, sr = model.predict(Zr)
+            fr = sp.feasible(Zr)
             for i, c in enumerate(crits):
                 sl = slice(i * self.n_refine, (i + 1) * self.n_refine)
-                v = c(mr[sl], sr[sl])
+                v = np.where(fr[sl], c(mr[sl], sr[sl]), -np.inf)
                 j = int(np.argmax(v))
                 if v[j] > inc_val[i]:
                     inc_val[i], inc[i] = v[j], Zr[sl][j]
             Z = np.concatenate([Z, Zr])
-            vals = np.concatenate([vals, np.stack([c(mr, sr) for c in crits])], axis=1)
+            feas = np.concatenate([feas, fr])
+            vr = np.stack([c(mr, sr) for c in crits])
+            vr[:, ~fr] = -np.inf
+            vals = np.concatenate([vals, vr], axis=1)
         # each criterion picks its best point that neither repeats an evaluated point nor
         # sits within batch_distance of a point already in this batch: on a forest's
         # piecewise-constant surface all criteria would otherwise pick the same leaf
@@ -367,7 +373,7 @@ class BayesOptimizer:
             fresh = np.ones(len(Uc), dtype=bool)
         d_chosen = np.full(len(Uc), np.inf)
         for i in range(q):
-            ok = fresh & (d_chosen >= self.batch_distance)
+            ok = fresh & feas & (d_chosen >= self.batch_distance)
             if ok.any():
                 j = int(np.flatnonzero(ok)[np.argmax(vals[i][ok])])
                 z_new, u_new = Z[j], Uc[j]

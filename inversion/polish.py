@@ -69,7 +69,9 @@ def _steps(z: np.ndarray, active: np.ndarray, lower: np.ndarray, upper: np.ndarr
 
 def central_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.ndarray,
                                 lower: np.ndarray, upper: np.ndarray, rel_step: float = 1e-6,
-                                r0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                                r0: np.ndarray | None = None,
+                                feasible: Callable[[np.ndarray], bool] | None = None
+                                ) -> tuple[np.ndarray, np.ndarray]:
     """Central-difference Jacobian (one batch of 2p simulations, + the centre if not given).
 
     For the identifiability report: where the model is only piecewise smooth in a
@@ -77,17 +79,22 @@ def central_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.nd
     one-sided slopes differ, and forward differences make two exactly equivalent
     parameters (C and W of a box touching the end) look independent. The central
     difference averages the slopes and keeps the equivalence exact. A coordinate at a
-    bound falls back to the one-sided step inward.
+    bound (or a constraint of the space, ``feasible``) falls back to the one-sided step
+    inward.
     """
     h = rel_step * (upper[active] - lower[active])
     pts = [] if r0 is not None else [z]
     plan = []
     for k, j in enumerate(active):
-        up = z[j] + h[k] <= upper[j]
-        dn = z[j] - h[k] >= lower[j]
         zp, zm = z.copy(), z.copy()
-        zp[j] += h[k] if up else 0.0
-        zm[j] -= h[k] if dn else 0.0
+        zp[j] += h[k]
+        zm[j] -= h[k]
+        up = z[j] + h[k] <= upper[j] and (feasible is None or feasible(zp))
+        dn = z[j] - h[k] >= lower[j] and (feasible is None or feasible(zm))
+        if not up:
+            zp[j] = z[j]
+        if not dn:
+            zm[j] = z[j]
         plan.append((up, dn))
         pts += [zp, zm]
     res = evaluate(pts)
@@ -110,7 +117,9 @@ def central_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.nd
 
 def finite_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.ndarray,
                                lower: np.ndarray, upper: np.ndarray, rel_step: float = 1e-6,
-                               r0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                               r0: np.ndarray | None = None,
+                               feasible: Callable[[np.ndarray], bool] | None = None
+                               ) -> tuple[np.ndarray, np.ndarray]:
     """Forward-difference Jacobian of the weighted residuals, as ONE batch of simulations.
 
     Parameters
@@ -124,6 +133,9 @@ def finite_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.nda
         Coordinates to differentiate.
     rel_step : float
         Step as a fraction of each coordinate's search range.
+    feasible : callable or None
+        The space's constraints (``z -> bool``): a step that would leave them goes the
+        other way.
 
     Returns
     -------
@@ -139,6 +151,9 @@ def finite_difference_jacobian(evaluate: Evaluate, z: np.ndarray, active: np.nda
     for k, j in enumerate(active):
         zk = z.copy()
         zk[j] += h[k]
+        if feasible is not None and not feasible(zk):
+            h[k] = -h[k]
+            zk[j] = z[j] + h[k]
         pts.append(zk)
     res = evaluate([z] + pts)
     r0 = res[0] if r0 is None else r0
@@ -168,7 +183,8 @@ def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.
            upper: np.ndarray, budget: int, *, rel_step: float = 1e-6, ftol: float = 1e-10,
            xtol: float = 1e-10, gtol: float = 1e-10, x_scale: Any = "jac",
            stall_window: int = 0, stall_factor: float = 0.5,
-           counter: Callable[[], int] = lambda: 0) -> PolishResult:
+           counter: Callable[[], int] = lambda: 0,
+           feasible: Callable[[np.ndarray], bool] | None = None) -> PolishResult:
     """Trust-region reflective least squares from ``z0`` within ``budget`` new simulations.
 
     Parameters
@@ -189,6 +205,10 @@ def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.
     stall_window, stall_factor : int, float
         Stop early when the best chi2 is above ``stall_factor`` times its value
         ``stall_window`` Jacobians ago (0: never), so that a restart can use the budget.
+    feasible : callable or None
+        The space's constraints (``z -> bool``). A step outside them is not simulated: it
+        counts as a very bad point, so the trust region shrinks back inside (the bounds
+        are handled by the trust-region method itself).
     """
     active = np.asarray(active, dtype=int)
     z0 = np.asarray(z0, dtype=float)
@@ -207,8 +227,14 @@ def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.
     def spent() -> int:
         return counter() - start
 
+    def penalty() -> np.ndarray:
+        m = next(iter(seen.values()))[1].size if seen else 1
+        return np.full(m, np.sqrt(10.0 * worst[0] / m))
+
     def fun(x: np.ndarray) -> np.ndarray:
         z = full(x)
+        if feasible is not None and not feasible(z):
+            return penalty()
         if spent() + 1 > budget:
             raise OutOfBudget
         r = evaluate([z])[0]
@@ -232,7 +258,8 @@ def polish(evaluate: Evaluate, z0: np.ndarray, active: Sequence[int], lower: np.
             if (len(history) > stall_window
                     and best_now > stall_factor * history[-1 - stall_window]):
                 raise Stalled
-        J, _ = finite_difference_jacobian(evaluate, z, active, lower, upper, rel_step)
+        J, _ = finite_difference_jacobian(evaluate, z, active, lower, upper, rel_step,
+                                          feasible=feasible)
         n_jac[0] += 1
         last_jac.clear()
         last_jac[z.tobytes()] = J

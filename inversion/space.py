@@ -5,10 +5,16 @@ Every optimiser component works in *search coordinates* ``z`` (one float per par
 ``z = index`` for a categorical. The surrogate is fitted on exactly the coordinates the
 acquisition searches, and the least-squares polish and the identifiability report use them
 too (so a modulus spanning 1e2-1e10 Pa is one well-scaled coordinate in [2, 10]).
+
+A space may carry linear constraints on the parameters' physical values
+(``Space([...], constraints=["C - W >= 0", "E_a > E_b"])``): the design, the acquisition
+and the polish only ever simulate points that satisfy them (:meth:`Space.feasible`), so an
+experiment can say which material the inclusion is and exclude a label-swapped optimum.
 """
 
 from __future__ import annotations
 
+import ast
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -18,7 +24,7 @@ import numpy as np
 
 from softscope.errors import InputError
 
-__all__ = ["Real", "Integer", "Categorical", "Space"]
+__all__ = ["Real", "Integer", "Categorical", "Space", "LinearConstraint"]
 
 
 def _finite(name: str, field: str, value: Any) -> float:
@@ -194,6 +200,106 @@ class Categorical:
 
 Parameter = Real | Integer | Categorical
 
+_OPS = {ast.GtE: (">=", 1.0, False), ast.Gt: (">", 1.0, True),
+        ast.LtE: ("<=", -1.0, False), ast.Lt: ("<", -1.0, True)}
+
+
+@dataclass(frozen=True)
+class LinearConstraint:
+    """``sum(coef[name] * value(name)) + const >= 0`` (``> 0`` when ``strict``), on the
+    parameters' physical values (Pa, mm, ...; not their log10 search coordinates).
+
+    Build it with :meth:`parse` from text such as ``"C - W >= 0"``, ``"E_a > E_b"`` or
+    ``"2 * C + W <= 40"``.
+    """
+
+    coef: tuple[tuple[str, float], ...]
+    const: float
+    strict: bool
+    text: str
+
+    @classmethod
+    def parse(cls, text: Any, names: Sequence[str]) -> "LinearConstraint | list":
+        """Parse one constraint (a chained one such as ``"0 <= C - W <= 20"`` gives a
+        list); :class:`InputError` names the constraint and what is wrong with it."""
+        if isinstance(text, LinearConstraint):
+            return text
+        if not isinstance(text, str) or not text.strip():
+            raise InputError(f"constraint {text!r}: must be a text such as 'C - W >= 0'")
+        where = f"constraint {text!r}"
+        try:
+            tree = ast.parse(text.strip(), mode="eval").body
+        except SyntaxError:
+            raise InputError(f"{where}: not a linear inequality such as 'C - W >= 0' "
+                             "(syntax error)") from None
+        if not isinstance(tree, ast.Compare):
+            raise InputError(f"{where}: needs a comparison >=, >, <= or < (e.g. 'C - W >= 0')")
+        sides = [tree.left] + list(tree.comparators)
+        lin = [_linear(e, names, where) for e in sides]
+        out = []
+        for k, op in enumerate(tree.ops):
+            if type(op) not in _OPS:
+                raise InputError(f"{where}: only >=, >, <= and < are supported (an equality "
+                                 "would leave no volume to search; fix the parameter instead)")
+            sym, sign, strict = _OPS[type(op)]
+            (ca, ka), (cb, kb) = lin[k], lin[k + 1]
+            coef = {n: sign * (ca.get(n, 0.0) - cb.get(n, 0.0)) for n in names}
+            coef = {n: v for n, v in coef.items() if v != 0.0}
+            if not coef:
+                raise InputError(f"{where}: names no parameter (or its terms cancel); "
+                                 f"parameters: {', '.join(names)}")
+            part = text if len(tree.ops) == 1 else (
+                f"{ast.unparse(sides[k])} {sym} {ast.unparse(sides[k + 1])}")
+            out.append(cls(tuple(coef.items()), sign * (ka - kb), strict, part))
+        return out[0] if len(out) == 1 else out
+
+    def value(self, X: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The constraint function (>= 0 where satisfied) of physical values."""
+        return sum(c * np.asarray(X[n], float) for n, c in self.coef) + self.const
+
+    def to_dict(self) -> dict:
+        return {"text": self.text, "coef": dict(self.coef), "const": self.const,
+                "strict": self.strict}
+
+
+def _linear(node: ast.AST, names: Sequence[str], where: str) -> tuple[dict[str, float], float]:
+    """(coefficients, constant) of a linear expression's AST."""
+    if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) \
+            and not isinstance(node.value, bool):
+        return {}, float(node.value)
+    if isinstance(node, ast.Name):
+        if node.id not in names:
+            raise InputError(f"{where}: {node.id!r} is not a parameter of the space; "
+                             f"parameters: {', '.join(names)}")
+        return {node.id: 1.0}, 0.0
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+        c, k = _linear(node.operand, names, where)
+        s = -1.0 if isinstance(node.op, ast.USub) else 1.0
+        return {n: s * v for n, v in c.items()}, s * k
+    if isinstance(node, ast.BinOp) and isinstance(node.op, (ast.Add, ast.Sub)):
+        ca, ka = _linear(node.left, names, where)
+        cb, kb = _linear(node.right, names, where)
+        s = 1.0 if isinstance(node.op, ast.Add) else -1.0
+        c = dict(ca)
+        for n, v in cb.items():
+            c[n] = c.get(n, 0.0) + s * v
+        return c, ka + s * kb
+    if isinstance(node, ast.BinOp) and isinstance(node.op, (ast.Mult, ast.Div)):
+        ca, ka = _linear(node.left, names, where)
+        cb, kb = _linear(node.right, names, where)
+        if isinstance(node.op, ast.Div):
+            if cb:
+                raise InputError(f"{where}: not linear (divides by a parameter)")
+            if kb == 0:
+                raise InputError(f"{where}: divides by zero")
+            return {n: v / kb for n, v in ca.items()}, ka / kb
+        if ca and cb:
+            raise InputError(f"{where}: not linear (a product of two parameters)")
+        c, k, f = (ca, ka, kb) if ca or not cb else (cb, kb, ka)
+        return {n: v * f for n, v in c.items()}, k * f
+    raise InputError(f"{where}: not a linear expression of the parameters "
+                     f"({ast.unparse(node)!r} is not allowed; use numbers, names, + - * /)")
+
 
 class Space:
     """An ordered set of named parameters.
@@ -209,7 +315,8 @@ class Space:
     to the unit cube ``[0, 1]^dim`` where the acquisition optimiser perturbs candidates.
     """
 
-    def __init__(self, parameters: Sequence[Parameter]):
+    def __init__(self, parameters: Sequence[Parameter],
+                 constraints: Sequence[str | LinearConstraint] = ()):
         params = list(parameters)
         if not params:
             raise InputError("the parameter space is empty: give at least one parameter")
@@ -227,6 +334,25 @@ class Space:
         self.upper = b[:, 1]
         self.is_log = np.array([p.kind == "real" and p.log for p in params])
         self.is_continuous = np.array([p.kind == "real" for p in params])
+        if isinstance(constraints, (str, LinearConstraint)):
+            constraints = [constraints]
+        numeric = [p.name for p in params if p.kind != "categorical"]
+        cons: list[LinearConstraint] = []
+        for c in constraints:
+            if isinstance(c, str):
+                for n in names:
+                    if n not in numeric and n in _identifiers(c):
+                        raise InputError(f"constraint {c!r}: {n} is categorical; a linear "
+                                         "constraint needs real or integer parameters")
+            got = LinearConstraint.parse(c, numeric)
+            cons.extend(got if isinstance(got, list) else [got])
+        self.constraints: tuple[LinearConstraint, ...] = tuple(cons)
+        if cons:
+            U = np.random.default_rng(12345).random((4096, len(params)))
+            if not self.feasible(self.snap(self.from_unit(U))).any():
+                raise InputError("the constraints " + "; ".join(c.text for c in cons)
+                                 + " exclude (almost) the whole search box: check their "
+                                 "signs against the parameters' ranges")
 
     # ------------------------------------------------------------------ basics
     @property
@@ -243,7 +369,41 @@ class Space:
         raise InputError(f"unknown parameter {name!r}; the space has {', '.join(self.names)}")
 
     def __repr__(self) -> str:
-        return "Space(" + ", ".join(f"{p.name}: {p.describe()}" for p in self.parameters) + ")"
+        cons = "".join(f"; {c.text}" for c in self.constraints)
+        return ("Space(" + ", ".join(f"{p.name}: {p.describe()}" for p in self.parameters)
+                + cons + ")")
+
+    # ------------------------------------------------------------ constraints
+    def feasible(self, Z: np.ndarray) -> np.ndarray:
+        """Which search points ``(n, dim)`` (or one ``(dim,)``, giving a bool) satisfy every
+        constraint (all do when there is none)."""
+        Z = np.asarray(Z, dtype=float)
+        one = Z.ndim == 1
+        Z = Z.reshape(-1, self.dim)
+        ok = np.ones(len(Z), dtype=bool)
+        if self.constraints:
+            X = {}
+            for i, p in enumerate(self.parameters):
+                if p.kind == "categorical":
+                    continue
+                x = Z[:, i]
+                X[p.name] = 10.0 ** x if self.is_log[i] else (
+                    np.round(x) if p.kind == "integer" else x)
+            for c in self.constraints:
+                g = c.value(X)
+                scale = sum(abs(v) * max(abs(self[n].low), abs(self[n].high), 1e-300)
+                            for n, v in c.coef)
+                ok &= (g > 0) if c.strict else (g >= -1e-12 * scale)
+        return bool(ok[0]) if one else ok
+
+    def violated(self, params: Mapping[str, Any]) -> list[str]:
+        """The constraints a params dict violates (their texts)."""
+        out = []
+        for c in self.constraints:
+            g = float(c.value({n: float(params[n]) for n, _ in c.coef}))
+            if not (g > 0 if c.strict else g >= 0):
+                out.append(c.text)
+        return out
 
     def coordinate_label(self, i: int) -> str:
         """Name of search coordinate ``i`` (``log10 E_b`` for a log parameter)."""
@@ -316,6 +476,23 @@ class Space:
         """
         if n <= 0:
             return np.zeros((0, self.dim))
+        if not self.constraints:
+            return self._sample(n, rng, method)
+        # constraints: draw more points of the same sequence and keep the feasible ones in
+        # order (a Sobol prefix stays well spread inside the feasible region)
+        sub = int(rng.integers(2**63 - 1))
+        m = n
+        for _ in range(12):
+            m *= 2
+            Z = self._sample(m, np.random.default_rng(sub), method)
+            Z = Z[self.feasible(Z)]
+            if len(Z) >= n:
+                return Z[:n]
+        raise InputError(f"could not draw {n} points satisfying the constraints "
+                         + "; ".join(c.text for c in self.constraints)
+                         + ": they leave too small a part of the search box")
+
+    def _sample(self, n: int, rng: np.random.Generator, method: str) -> np.ndarray:
         from scipy.stats import qmc  # slow to import; workers never need it
 
         seed = int(rng.integers(2**63 - 1))
@@ -337,7 +514,10 @@ class Space:
 
     # ------------------------------------------------------------ serialise
     def to_dict(self) -> dict:
-        return {"parameters": [p.to_dict() for p in self.parameters]}
+        d: dict[str, Any] = {"parameters": [p.to_dict() for p in self.parameters]}
+        if self.constraints:
+            d["constraints"] = [c.text for c in self.constraints]
+        return d
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "Space":
@@ -354,4 +534,12 @@ class Space:
             else:
                 raise InputError(f"parameters[{i}].kind must be real, integer or categorical, "
                                  f"got {kind!r}")
-        return cls(out)
+        return cls(out, constraints=d.get("constraints", ()))
+
+
+def _identifiers(text: str) -> set[str]:
+    try:
+        return {n.id for n in ast.walk(ast.parse(text.strip(), mode="eval"))
+                if isinstance(n, ast.Name)}
+    except SyntaxError:
+        return set()

@@ -144,6 +144,24 @@ def test_case4_without_the_force_only_the_ratio_is_measured():
     assert ratio and rel(ratio[0].value, 1e3) < 2e-3 and ratio[0].sigma_z < 0.02
 
 
+def test_case4_label_swap_is_excluded_by_saying_which_material_is_the_inclusion():
+    """Seed 1 at budget 150 lands on the swapped beam (E_b = 1e6 with a box [0, 30] of 1e3,
+    an exact second optimum inside the search box); the constraint E_a > E_b (the inclusion
+    is the stiffer material) excludes it from the design, the acquisition and the polish."""
+    model = _model()
+    free = optimize(model, Space(MODULI + BOX), _observations(model), budget=150,
+                    batch_size=10, executor="serial", seed=1)
+    assert rel(free.best_params["E_b"], 1e6) < 2e-3  # the swap, as documented
+    space = Space(MODULI + BOX, constraints=["E_a > E_b"])
+    res = optimize(model, space, _observations(model), budget=150, batch_size=10,
+                   executor="serial", seed=1)
+    assert all(space.feasible(np.asarray(t.z)) for t in res.trials)
+    b = res.best_params
+    assert rel(b["E_b"], 1e3) < 2e-3 and rel(b["E_a"], 1e6) < 2e-3
+    assert res.status["E_b"] == res.status["E_a"] == "identified"
+    _check_edge_only(res)
+
+
 def test_saint_venant_kirchhoff_case2():
     model = _model(material="saint_venant_kirchhoff")
     # compressible SVK (nu = 0.45) does not converge with a box much softer than the matrix

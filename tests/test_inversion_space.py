@@ -133,3 +133,89 @@ def test_optimize_rejects_bad_arguments_with_input_errors(kwargs, words):
         optimize(prob, prob.space, prob.observations(), **{"budget": 10, **kwargs})
     for w in words:
         assert w in str(e.value)
+
+
+# ------------------------------------------------------------------ linear constraints
+def box_space(*constraints):
+    return Space([Real("E_b", 1e2, 1e10, log=True, unit="Pa"),
+                  Real("E_a", 1e2, 1e10, log=True, unit="Pa"),
+                  Real("C", 0.0, 50.0, unit="mm"), Real("W", 0.0, 25.0, unit="mm")],
+                 constraints=list(constraints))
+
+
+def test_constraints_act_on_physical_values_and_the_design_respects_them():
+    sp = box_space("C - W >= 0", "E_a > E_b")
+    z = lambda eb, ea, c, w: np.array([np.log10(eb), np.log10(ea), c, w])  # noqa: E731
+    assert sp.feasible(z(1e3, 1e6, 40.0, 10.0))
+    assert not sp.feasible(z(1e6, 1e3, 40.0, 10.0))        # the label swap
+    assert not sp.feasible(z(1e3, 1e6, 15.0, 20.0))        # C - W < 0
+    assert sp.feasible(z(1e3, 1e6, 15.0, 15.0))            # >= includes the boundary
+    assert sp.violated({"E_b": 1e6, "E_a": 1e3, "C": 1.0, "W": 2.0}) == ["C - W >= 0",
+                                                                           "E_a > E_b"]
+    Z = sp.sample(64, np.random.default_rng(3))
+    assert Z.shape == (64, 4) and sp.feasible(Z).all()
+    assert np.all(Z >= sp.lower) and np.all(Z <= sp.upper)
+    # about half of the box is E_a > E_b: the design still spreads over all of that half
+    assert np.ptp(Z[:, 1] - Z[:, 0]) > 5.0
+    np.testing.assert_array_equal(Z, sp.sample(64, np.random.default_rng(3)))
+    # chained, scaled and divided forms; a journal's space round-trips with its constraints
+    sp2 = box_space("0 <= C - W <= 20", "2 * W <= C + 10", "E_a / 10 >= E_b")
+    assert [c.text for c in sp2.constraints] == ["0 <= C - W", "C - W <= 20",
+                                                  "2 * W <= C + 10", "E_a / 10 >= E_b"]
+    assert Space.from_dict(sp2.to_dict()).to_dict() == sp2.to_dict()
+    assert not sp2.feasible(z(1e3, 5e3, 30.0, 15.0)) and sp2.feasible(z(1e3, 2e4, 30.0, 15.0))
+    assert not sp2.feasible(z(1e3, 2e4, 40.0, 10.0))  # C - W > 20
+    assert "C - W >= 0" in repr(sp)
+
+
+@pytest.mark.parametrize("constraint, words", [
+    ("C - W", ["'C - W'", "comparison"]),
+    ("C * W >= 0", ["not linear", "product"]),
+    ("C / W >= 1", ["not linear", "divides"]),
+    ("C - O >= 0", ["'O'", "not a parameter", "E_b, E_a, C, W"]),
+    ("E_a == E_b", ["only >=", "equality"]),
+    ("3 >= 1", ["names no parameter"]),
+    ("C - W >= 60", ["exclude", "C - W >= 60"]),
+    ("C - W >=", ["syntax"]),
+    ("abs(C) >= 1", ["not a linear expression", "abs(C)"]),
+    (3, ["must be a text"]),
+])
+def test_malformed_constraints_are_input_errors_naming_them(constraint, words):
+    with pytest.raises(InputError) as e:
+        box_space(constraint)
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_categorical_parameters_cannot_be_constrained():
+    with pytest.raises(InputError, match="categorical"):
+        Space([Real("a", 0, 1), Categorical("law", ("x", "y"))], constraints=["law > a"])
+
+
+class TwoOptima:
+    """Residuals ``(a + b - 4, a b - 3)``: zero at (1, 3) and at (3, 1), a label swap."""
+
+    def __call__(self, params):
+        a, b = float(params["a"]), float(params["b"])
+        return np.array([a + b - 4.0, a * b - 3.0])
+
+
+@pytest.mark.parametrize("constraint, want", [("a > b", (3.0, 1.0)), ("b >= a", (1.0, 3.0))])
+def test_optimize_never_simulates_outside_the_constraints_and_picks_the_labelling(
+        constraint, want):
+    from inversion import optimize
+
+    sp = Space([Real("a", 0.0, 5.0), Real("b", 0.0, 5.0)], constraints=[constraint])
+    seen = []
+
+    class Counting(TwoOptima):
+        def __call__(self, params):
+            seen.append((params["a"], params["b"]))
+            return super().__call__(params)
+
+    res = optimize(Counting(), sp, Observations.single(np.zeros(2), 1e-3), budget=120,
+                   batch_size=5, executor="serial", seed=0)
+    assert seen and all(sp.violated({"a": a, "b": b}) == [] for a, b in seen)
+    assert all(sp.feasible(np.asarray(t.z)) for t in res.trials)
+    assert {t.phase for t in res.trials} >= {"design", "bo", "polish"}
+    np.testing.assert_allclose([res.best_params["a"], res.best_params["b"]], want, atol=1e-4)
