@@ -94,12 +94,39 @@ class Material(_Strict):
 
 
 class Pins(_Strict):
-    """Pins' material coordinates (P, 3) mm in the specimen frame, optional names."""
+    """Pins' material coordinates (P, 3) mm in the specimen frame, optional names.
+
+    Either ``material_mm = [[x, y, z], ...]``, or a row along x: ``count``, ``first_x_mm``,
+    ``spacing_mm`` and the row's ``y_mm`` and ``z_mm`` (written out as ``material_mm``)."""
 
     radius_mm: PositiveFloat | None = None
     material_mm: Annotated[list[tuple[FiniteFloat, FiniteFloat, FiniteFloat]],
                            Field(min_length=1)]
     names: list[str] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _row(cls, data: Any) -> Any:
+        keys = ("count", "first_x_mm", "spacing_mm", "y_mm", "z_mm")
+        if not isinstance(data, dict) or not any(k in data for k in keys):
+            return data
+        if "material_mm" in data:
+            raise ValueError("give either material_mm or a row (count, first_x_mm, "
+                             "spacing_mm, y_mm, z_mm), not both")
+        missing = [k for k in keys if k not in data]
+        if missing:
+            raise ValueError(f"a row of pins needs {', '.join(keys)}; missing: "
+                             f"{', '.join(missing)}")
+        d = dict(data)
+        n, x0, dx, y, z = (d.pop(k) for k in keys)
+        ok = (isinstance(n, int) and not isinstance(n, bool) and n >= 1 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            for v in (x0, dx, y, z)))
+        if not ok:
+            raise ValueError("count must be an integer >= 1 and first_x_mm, spacing_mm, "
+                             "y_mm, z_mm finite numbers")
+        d["material_mm"] = [[float(x0 + i * dx), float(y), float(z)] for i in range(n)]
+        return d
 
     @model_validator(mode="after")
     def _names(self) -> Pins:
@@ -195,10 +222,53 @@ class Board(_Strict):
 
 
 class Calibration(_Strict):
+    """Where the calibration comes from: an existing ``file`` (softscope JSON, OpenCV YAML
+    or aniposelib TOML) or board images (``left_dir``, ``right_dir`` and ``board``); paths
+    are relative to the experiment file."""
+
+    file: str | None = None
     left_dir: str | None = None
     right_dir: str | None = None
     n_views: Annotated[int, Field(ge=0)] | None = None
     board: Board | None = None
+
+
+class ObservationFiles(_Strict):
+    """Measurements recorded with the video: the load cell's force CSV
+    (``frame,time_s,force_N[,sigma_N]``; a relative path is relative to the experiment
+    file) and its 1-sigma where the CSV has no ``sigma_N``."""
+
+    force_csv: Annotated[str, Field(min_length=1)] | None = None
+    force_sigma_n: PositiveFloat | None = None
+
+    @model_validator(mode="after")
+    def _pair(self) -> ObservationFiles:
+        if self.force_sigma_n is not None and self.force_csv is None:
+            raise ValueError("force_sigma_n is given but force_csv is not: name the load "
+                             "cell's CSV file")
+        return self
+
+
+class Inversion(_Strict):
+    """``[inversion]``: the budget and how to run the simulations (CLI flags override)."""
+
+    budget: Annotated[int, Field(ge=1)] = 150
+    batch: Annotated[int, Field(ge=1)] = 10
+    workers: Annotated[int, Field(ge=1)] = 2
+    scheduler: str | None = None
+    seed: Annotated[int, Field(ge=0)] = 0
+    mesh: Annotated[list[Annotated[int, Field(ge=1)]],
+                    Field(min_length=3, max_length=3)] | None = None
+    levels: Annotated[int, Field(ge=0)] = 32
+
+
+class Diagnosis(_Strict):
+    """``[diagnosis]``: whether to diagnose the best fit, the false-alarm rate, and
+    candidate effects to leave out of the library."""
+
+    enabled: bool = True
+    alpha: Annotated[float, Field(gt=0, lt=0.5)] = 0.01
+    exclude: list[str] = Field(default_factory=list)
 
 
 class Membrane(_Strict):
@@ -319,6 +389,11 @@ class Experiment(_Strict):
     stiff_box: StiffBox | None = None
     unknowns: Annotated[list[Unknown], Field(min_length=1)]
     known: list[Known] = Field(default_factory=list)
+    inversion: Inversion = Field(default_factory=Inversion)
+    diagnosis: Diagnosis = Field(default_factory=Diagnosis)
+    observations: ObservationFiles = Field(default_factory=ObservationFiles)
+    #: linear inequalities between unknowns, e.g. "E_a > E_b" or "C - W >= 0"
+    constraints: list[str] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _consistent(self) -> Experiment:
@@ -368,7 +443,28 @@ class Experiment(_Strict):
         if "E_b" not in set(names + kn):
             raise ValueError("the matrix modulus E_b is neither an unknown nor known: add it "
                              "to [[unknowns]] or [[known]]")
+        for i, c in enumerate(self.constraints):
+            try:  # it parses, names unknowns and leaves part of their ranges feasible
+                self.space(constraints=[c])
+            except InputError as exc:
+                raise ValueError(f"constraints[{i}]: {exc}") from None
+        if len(self.constraints) > 1:
+            try:
+                self.space()
+            except InputError as exc:
+                raise ValueError(f"constraints: {exc}") from None
         return self
+
+    def force_path(self, experiment_path: str | Path | None = None) -> Path | None:
+        """The load cell's CSV of ``[observations]`` (relative to the experiment file's
+        folder), or None."""
+        f = self.observations.force_csv
+        if f is None:
+            return None
+        p = Path(f)
+        if not p.is_absolute() and experiment_path is not None:
+            p = Path(experiment_path).parent / p
+        return p
 
     # ------------------------------------------------------------------ views
     @property
@@ -479,12 +575,14 @@ class Experiment(_Strict):
             material=self.material.fem_name, inclusion=kind, force_from=lifted, defaults=d,
             z_breaks=tuple(zb), levels=levels)
 
-    def space(self):
-        """:class:`inversion.Space` of the ``[[unknowns]]`` (names as written in the file)."""
+    def space(self, constraints: list[str] | None = None):
+        """:class:`inversion.Space` of the ``[[unknowns]]`` (names as written in the file)
+        with the file's ``constraints`` (or the ones given)."""
         from inversion import Real, Space
 
         return Space([Real(u.name, u.low, u.high, log=u.scale == "log",
-                           unit=u.unit or _param_unit(u.name)) for u in self.unknowns])
+                           unit=u.unit or _param_unit(u.name)) for u in self.unknowns],
+                     constraints=self.constraints if constraints is None else constraints)
 
 
 def _loc(loc: tuple[Any, ...]) -> str:
@@ -551,4 +649,46 @@ def load_experiment(path: str | Path) -> Experiment:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not a valid TOML file: {exc}") from None
+    load = doc.get("load") if isinstance(doc, dict) else None
+    if isinstance(load, dict) and "csv" in load:
+        doc = dict(doc)
+        doc["load"] = _load_from_csv(dict(load), path)
     return parse_experiment(doc, str(path))
+
+
+def _load_from_csv(load: dict[str, Any], exp_path: Path) -> dict[str, Any]:
+    """``[load] csv = "load.csv"``: the history from a CSV with columns ``time_s,lift_mm``
+    (relative to the experiment file), instead of the inline ``times_s`` / ``lift_mm``."""
+    import csv
+
+    name = load.pop("csv")
+    if not isinstance(name, str):
+        raise InputError(f"{exp_path}: load.csv: expected a file name, got {name!r}")
+    if "times_s" in load or "lift_mm" in load:
+        raise InputError(f"{exp_path}: load: give either csv or times_s/lift_mm, not both")
+    f = (exp_path.parent / name) if not Path(name).is_absolute() else Path(name)
+    try:
+        with open(f, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except FileNotFoundError:
+        raise InputError(f"{exp_path}: load.csv: {f} not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{f}: cannot read the load history: {exc}") from None
+    if not rows or not {"time_s", "lift_mm"} <= set(rows[0]):
+        raise InputError(f"{f}: expected the columns time_s,lift_mm (header line first)")
+    t, z = [], []
+    for i, r in enumerate(rows, start=2):
+        try:
+            tv, zv = float(r["time_s"]), float(r["lift_mm"])
+        except (TypeError, ValueError):
+            raise InputError(f"{f}: line {i}: time_s and lift_mm must be numbers, got "
+                             f"{r['time_s']!r}, {r['lift_mm']!r}") from None
+        if not (math.isfinite(tv) and math.isfinite(zv)):
+            raise InputError(f"{f}: line {i}: time_s and lift_mm must be finite, got "
+                             f"{tv}, {zv}")
+        if tv < 0:
+            raise InputError(f"{f}: line {i}: time_s must be >= 0, got {tv}")
+        t.append(tv)
+        z.append(zv)
+    load.update(times_s=t, lift_mm=z)
+    return load

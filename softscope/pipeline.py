@@ -1,0 +1,692 @@
+"""The end-to-end pipeline: two videos and an experiment file -> an answer.
+
+``run(experiment, left, right, out)`` runs the stages
+
+    calibrate -> track -> invert -> diagnose -> export -> report -> rerun
+
+each writing into its own folder of ``out`` (the layout is in ``docs/pipeline.md``), and
+records in ``out/run.json`` a key per stage: the SHA-256 of everything the stage reads
+(input files by content, upstream outputs by content, the options, the softscope version).
+A stage whose key and outputs are already there is not run again, so a rerun after a change
+redoes only what the change touches, and a killed run resumes where it stopped (the
+inversion from its journal, without repeating a completed simulation).
+
+The same stages are the subcommands ``softscope calibrate``, ``track``, ``invert``,
+``diagnose``, ``report`` and ``view``; this module only chains them and caches.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from softscope.errors import ComputationError, InputError, SoftscopeError
+
+__all__ = ["RunResult", "run", "STAGES", "load_run"]
+
+#: The stages in order.
+STAGES = ("calibrate", "track", "invert", "diagnose", "export", "report", "rerun")
+MANIFEST = "run.json"
+FORMAT = "softscope-run/1"
+
+
+# --------------------------------------------------------------------------- hashing
+def _hash_file(path: Path, h: Any) -> None:
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+
+
+def digest(*items: Any) -> str:
+    """SHA-256 over files (by content), folders (every file, by relative name and content)
+    and JSON-able values, in order."""
+    h = hashlib.sha256()
+    for it in items:
+        if isinstance(it, Path):
+            if it.is_dir():
+                for f in sorted(p for p in it.rglob("*") if p.is_file()):
+                    h.update(str(f.relative_to(it)).encode())
+                    _hash_file(f, h)
+            elif it.is_file():
+                _hash_file(it, h)
+            else:
+                h.update(f"<missing {it}>".encode())
+        else:
+            h.update(json.dumps(it, sort_keys=True, default=str).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return str(obj)
+
+
+def _write_json(path: Path, doc: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(json.dumps(doc, indent=2, default=_jsonable))
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write ({exc.strerror or exc}); check the output "
+                         "folder's permissions and free space") from None
+
+
+# --------------------------------------------------------------------------- result
+@dataclass
+class RunResult:
+    """What :func:`run` returns: the run folder, the combined ``result.json`` content and
+    the per-stage records (key, status, wall time, whether it was reused from the cache)."""
+
+    out: Path
+    result: dict[str, Any]
+    stages: dict[str, dict[str, Any]]
+    files: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def parameters(self) -> dict[str, Any]:
+        """The final parameters (after the diagnosis, when it added an effect)."""
+        return self.result.get("parameters", {})
+
+    @property
+    def diagnosis(self) -> dict[str, Any] | None:
+        return self.result.get("diagnosis")
+
+    def summary(self) -> str:
+        return self.result.get("summary", "")
+
+    def __repr__(self) -> str:  # notebook-friendly
+        return f"RunResult(out={str(self.out)!r})\n{self.summary()}"
+
+
+# --------------------------------------------------------------------------- manifest
+class _Manifest:
+    def __init__(self, out: Path):
+        self.path = out / MANIFEST
+        self.doc: dict[str, Any] = {"format": FORMAT, "stages": {}}
+        if self.path.exists():
+            try:
+                doc = json.loads(self.path.read_text())
+            except (OSError, json.JSONDecodeError):
+                doc = None  # a torn manifest: every stage is redone (outputs are re-checked)
+            if isinstance(doc, dict) and doc.get("format") == FORMAT:
+                self.doc = doc
+                self.doc.setdefault("stages", {})
+
+    def record(self, stage: str) -> dict[str, Any]:
+        return self.doc["stages"].get(stage, {})
+
+    def set(self, stage: str, **rec: Any) -> None:
+        self.doc["stages"][stage] = rec
+        self.save()
+
+    def save(self) -> None:
+        _write_json(self.path, self.doc)
+
+
+def _fresh(rec: Mapping[str, Any], key: str, outputs: Iterable[Path]) -> bool:
+    return (rec.get("key") == key and rec.get("status") == "done"
+            and all(p.exists() for p in outputs))
+
+
+# --------------------------------------------------------------------------- inputs
+def _resolve(base: Path, name: str | None) -> Path | None:
+    if name is None:
+        return None
+    p = Path(name)
+    return p if p.is_absolute() else base / p
+
+
+def _pick_video(exp: Any, base: Path, side: str) -> Path | None:
+    v = exp.video
+    for name in (getattr(v, f"{side}_mp4"), getattr(v, side), getattr(v, f"{side}_frames")):
+        p = _resolve(base, name)
+        if p is not None and p.exists():
+            return p
+    return _resolve(base, getattr(v, side))
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".softscope-write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot write there ({exc.strerror or exc}); choose "
+                         "a writable folder") from None
+
+
+# --------------------------------------------------------------------------- run
+def run(experiment: str | Path, left: str | Path | None = None,
+        right: str | Path | None = None, out: str | Path = "softscope-run", *,
+        calib: str | Path | None = None, calib_left: str | Path | None = None,
+        calib_right: str | Path | None = None, board: str | Path | None = None,
+        force: str | Path | None = None, workers: int | None = None,
+        scheduler: str | None = None, budget: int | None = None, seed: int | None = None,
+        mesh: Sequence[int] | None = None, levels: int | None = None,
+        diagnose: bool | None = None, alpha: float | None = None,
+        exclude: Sequence[str] | None = None, report: bool = True, rerun: bool = True,
+        redo: Sequence[str] = (), truth: str | Path | None = None,
+        info: Callable[[str], None] | None = None, progress: Any = None) -> RunResult:
+    """Run the whole pipeline (see the module docstring) and return a :class:`RunResult`.
+
+    Parameters
+    ----------
+    experiment : the experiment file (TOML). Its ``[video]``, ``[calibration]``,
+        ``[observations]``, ``[inversion]`` and ``[diagnosis]`` tables give the defaults of
+        the arguments below (relative paths are relative to the experiment file).
+    left, right : the two videos (MP4/AVI/MKV or image folders).
+    out : the run folder (created; an existing one is reused as a cache).
+    calib : an existing calibration (softscope JSON, OpenCV YAML, aniposelib TOML) instead
+        of calibrating from ``calib_left`` / ``calib_right`` board images with ``board``.
+    force : the load cell's CSV (``frame,time_s,force_N[,sigma_N]``).
+    workers, scheduler, budget, seed, mesh, levels : the inversion's (``[inversion]``).
+    diagnose, alpha, exclude : the diagnosis's (``[diagnosis]``).
+    report, rerun : write ``report.html`` / ``run.rrd`` at the end.
+    redo : stages to run again even when cached (``"all"`` for every one).
+    truth : a data_synth ``truth.json``: the result is then compared with the truth.
+    info : callable receiving one status line per stage.
+    progress : ``progress(iterable=None, total=None, desc=, unit=)`` returning a tqdm-like
+        bar (the CLI's); None: silent.
+    """
+    from softscope.experiment import load_experiment
+
+    t_run = time.time()
+    say = info or (lambda s: None)
+    exp_path = Path(experiment)
+    exp = load_experiment(exp_path)
+    base = exp_path.parent
+    out = Path(out)
+    _check_out(out)
+    bad = sorted(set(redo) - set(STAGES) - {"all"})
+    if bad:
+        raise InputError(f"--redo: unknown stage(s) {', '.join(bad)}; stages: "
+                         f"{', '.join(STAGES)} or all")
+    redo_set = set(STAGES) if "all" in redo else set(redo)
+    inv, dia = exp.inversion, exp.diagnosis
+    workers = inv.workers if workers is None else workers
+    scheduler = inv.scheduler if scheduler is None else scheduler
+    budget = inv.budget if budget is None else budget
+    seed = inv.seed if seed is None else seed
+    mesh = inv.mesh if mesh is None else mesh
+    levels = inv.levels if levels is None else levels
+    diagnose = dia.enabled if diagnose is None else diagnose
+    alpha = dia.alpha if alpha is None else alpha
+    exclude = tuple(dia.exclude if exclude is None else exclude)
+    for name, v, lo in (("workers", workers, 1), ("budget", budget, 1), ("levels", levels, 0)):
+        if v < lo:
+            raise InputError(f"--{name} must be >= {lo}, got {v}")
+    if not 0 < alpha < 0.5:
+        raise InputError(f"--alpha (false-alarm rate) must be in (0, 0.5), got {alpha}")
+
+    left = Path(left) if left is not None else _pick_video(exp, base, "left")
+    right = Path(right) if right is not None else _pick_video(exp, base, "right")
+    for side, p in (("left", left), ("right", right)):
+        if p is None:
+            raise InputError(f"no {side} video: give --{side}, or [video] {side} in "
+                             f"{exp_path}")
+        if not p.exists():
+            raise InputError(f"{p}: {side} video not found")
+    if force is None:
+        force = exp.force_path(exp_path) if hasattr(exp, "force_path") else None
+    force = Path(force) if force is not None else None
+    if force is not None and not force.exists():
+        raise InputError(f"{force}: load-cell force CSV not found")
+    calib = Path(calib) if calib is not None else _resolve(base, exp.calibration.file)
+    if calib is None:
+        calib_left = Path(calib_left) if calib_left else _resolve(base, exp.calibration.left_dir)
+        calib_right = (Path(calib_right) if calib_right
+                       else _resolve(base, exp.calibration.right_dir))
+        if calib_left is None or calib_right is None:
+            raise InputError(f"no calibration: give --calib FILE, or board images "
+                             f"(--calib-left/--calib-right, or [calibration] left_dir/"
+                             f"right_dir in {exp_path})")
+        for side, p in (("left", calib_left), ("right", calib_right)):
+            if not p.exists():
+                raise InputError(f"{p}: {side} calibration images not found")
+    elif not calib.exists():
+        raise InputError(f"{calib}: calibration file not found")
+
+    man = _Manifest(out)
+    man.doc["inputs"] = {
+        "experiment": str(exp_path.resolve()), "left": str(left.resolve()),
+        "right": str(right.resolve()), "calib": str(calib.resolve()) if calib else None,
+        "calib_left": str(calib_left.resolve()) if calib is None else None,
+        "calib_right": str(calib_right.resolve()) if calib is None else None,
+        "force": str(force.resolve()) if force else None,
+        "truth": str(Path(truth).resolve()) if truth else None}
+    man.doc["options"] = {"workers": workers, "scheduler": scheduler, "budget": budget,
+                          "seed": seed, "mesh": list(mesh) if mesh else None,
+                          "levels": levels, "diagnose": diagnose, "alpha": alpha,
+                          "exclude": list(exclude)}
+    man.save()
+    from softscope import __version__
+
+    stages: dict[str, dict[str, Any]] = {}
+
+    def stage(name: str, key: str, outputs: Sequence[Path], fn: Callable[[], Any],
+              detail: str) -> bool:
+        rec = man.record(name)
+        if name not in redo_set and _fresh(rec, key, outputs):
+            say(f"[{name}] cached ({detail})")
+            stages[name] = {**rec, "cached": True}
+            return False
+        say(f"[{name}] {detail} ...")
+        t0 = time.time()
+        man.set(name, key=key, status="running", started=t0)
+        try:
+            fn()
+        except BaseException as exc:
+            status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+            man.set(name, key=key, status=status, started=t0, wall_s=time.time() - t0,
+                    error=str(exc)[:500])
+            raise
+        rec = {"key": key, "status": "done", "started": t0, "wall_s": time.time() - t0,
+               "outputs": [str(p.relative_to(out)) for p in outputs]}
+        man.set(name, **rec)
+        stages[name] = {**rec, "cached": False}
+        say(f"[{name}] done in {rec['wall_s']:.1f} s")
+        return True
+
+    def bar(total: int, desc: str, unit: str):
+        return progress(total=total, desc=desc, unit=unit) if progress else None
+
+    def wrap(desc: str, unit: str):
+        if not progress:
+            return None
+        return lambda it, total=None: progress(it, total=total, desc=desc, unit=unit)
+
+    # ---- calibrate
+    cdir = out / "calibrate"
+    calib_json = cdir / "calib.json"
+    exports = [cdir / "stereo.yml", cdir / "calibration.toml"]
+    if calib is not None:
+        key = digest("calibrate-load", __version__, calib)
+
+        def do_calib() -> None:
+            from calibration.group import CameraGroup
+
+            cdir.mkdir(parents=True, exist_ok=True)
+            g = CameraGroup.load(calib)
+            g.save(calib_json, extra={"report": {"source": str(calib)}})
+            g.to_opencv_yaml(exports[0])
+            g.to_aniposelib_toml(exports[1])
+        stage("calibrate", key, [calib_json, *exports], do_calib, f"loading {calib}")
+    else:
+        board_file = Path(board) if board else None
+        if board_file is None:
+            for cand in (calib_left.parent / "board.json", base / "board.json"):
+                if cand.exists():
+                    board_file = cand
+                    break
+        if board_file is None and exp.calibration.board is not None:
+            cdir.mkdir(parents=True, exist_ok=True)
+            board_file = cdir / "board.json"
+            _write_json(board_file, exp.calibration.board.model_dump(exclude_none=True))
+        if board_file is None:
+            raise InputError(f"no calibration board: give --board FILE or "
+                             f"[calibration.board] in {exp_path}")
+        key = digest("calibrate", __version__, calib_left, calib_right, board_file)
+
+        def do_calib() -> None:
+            from softscope.commands.calibrate import calibrate_files
+
+            calibrate_files(calib_left, calib_right, board_file, calib_json,
+                            export_yaml=exports[0], export_toml=exports[1],
+                            progress=wrap("calibrate", "pair"))
+        stage("calibrate", key, [calib_json, *exports], do_calib,
+              f"calibrating from {calib_left} and {calib_right}")
+
+    # ---- track
+    tdir = out / "track"
+    traj = tdir / "trajectories.csv"
+    key = digest("track", __version__, exp_path, left, right, calib_json)
+
+    def do_track() -> None:
+        from tracking.pipeline import track_files
+
+        res = track_files(left, right, calib_json, exp_path, progress=wrap("track", "frame"))
+        res.write(tdir)
+        s = res.summary()
+        for m in res.messages:
+            say(f"[track] warning: {m}")
+        say(f"[track] {s['pin_frames_3d']} of {s['pin_frames_total']} pin-frames in 3D, "
+            f"registration residual {s['registration_residual_mm']:.3f} mm")
+    stage("track", key, [traj, tdir / "trajectories.npz", tdir / "tracking_summary.json"],
+          do_track, f"tracking {left.name} and {right.name}")
+
+    # ---- invert
+    idir = out / "invert"
+    inv_json = idir / "result.json"
+    inv_opts = {"budget": budget, "seed": seed, "mesh": list(mesh) if mesh else None,
+                "levels": levels, "batch": inv.batch}
+    key = digest("invert", __version__, exp_path, traj, force or "no-force", inv_opts)
+
+    def do_invert() -> None:
+        from softscope.commands.invert import JOURNAL, invert
+
+        rec = man.record("invert")
+        journal = idir / JOURNAL
+        resume = journal.exists() and rec.get("key") == key
+        if journal.exists() and not resume:
+            shutil.rmtree(idir)  # a stale run of other inputs
+        if resume:
+            say("[invert] resuming from the journal (completed simulations are reused)")
+        b = bar(budget, "invert", "sim")
+
+        def on_progress(p: Any) -> None:
+            if b is not None:
+                b.n = p.evaluation
+                if p.best_loss is not None:
+                    b.set_postfix({"phase": p.phase, "best_chi2": f"{p.best_loss:.4g}"},
+                                  refresh=False)
+                b.refresh()
+        try:
+            invert(exp_path, traj, idir, force=force, workers=workers, scheduler=scheduler,
+                   resume=resume, budget=budget, batch=inv.batch, seed=seed,
+                   mesh=tuple(mesh) if mesh else None, levels=levels, progress=on_progress)
+        finally:
+            if b is not None:
+                b.close()
+    stage("invert", key, [inv_json], do_invert,
+          f"fitting {', '.join(exp.unknown_names)} (budget {budget})")
+
+    # ---- diagnose
+    ddir = out / "diagnose"
+    diag_json = ddir / "diagnosis.json"
+    if diagnose:
+        key = digest("diagnose", __version__, exp_path, traj, inv_json, calib_json,
+                     force or "no-force", {"alpha": alpha, "exclude": list(exclude),
+                                           "workers": workers})
+
+        def do_diagnose() -> None:
+            from softscope.commands.diagnose import diagnose_files
+
+            kw: dict[str, Any] = dict(alpha=alpha, exclude=exclude, workers=workers,
+                                      force=force, scheduler=scheduler,
+                                      progress=lambda s: say(f"[diagnose] {s}"))
+            import inspect
+
+            if "calib" in inspect.signature(diagnose_files).parameters:
+                kw["calib"] = calib_json
+            diagnose_files(exp_path, traj, inv_json, ddir, **kw)
+        stage("diagnose", key, [diag_json, ddir / "fit.npz"], do_diagnose,
+              f"testing the fit against noise (false-alarm rate {alpha:g})")
+    else:
+        stages["diagnose"] = {"status": "skipped"}
+        man.set("diagnose", status="skipped")
+
+    # ---- export: fitted arrays, FE surface per frame, fitted mesh, result.json
+    fdir = out / "fit"
+    res_json = out / "result.json"
+    key = digest("export", __version__, exp_path, traj, inv_json,
+                 diag_json if diagnose else "no-diagnosis", truth and Path(truth))
+
+    def do_export() -> None:
+        fdir.mkdir(parents=True, exist_ok=True)
+        _export(exp, exp_path, traj, inv_json, diag_json if diagnose else None, fdir,
+                mesh=mesh, levels=levels)
+    stage("export", key, [fdir / "fit.npz", fdir / "surface.npz", fdir / "mesh_final.vtu"],
+          do_export, "simulating the fitted model for the outputs")
+    result = _combine(exp, exp_path, out, man, stages, truth=truth,
+                      wall_s=time.time() - t_run)
+    _write_json(res_json, result)
+
+    # ---- report and rerun recording (read only the run folder)
+    files = {"result": str(res_json)}
+    if report:
+        html = out / "report.html"
+        key = digest("report", __version__, res_json, calib_json, traj, fdir / "fit.npz")
+
+        def do_report() -> None:
+            from softscope.report import write_report
+
+            write_report(out)
+        stage("report", key, [html], do_report, "writing report.html")
+        files["report"] = str(html)
+    if rerun:
+        rrd = out / "run.rrd"
+        key = digest("rerun", __version__, res_json, calib_json, traj, fdir / "fit.npz")
+
+        def do_rerun() -> None:
+            from softscope.viz.record import log_run
+
+            log_run(out, save=rrd)
+        stage("rerun", key, [rrd], do_rerun, "logging every stage to run.rrd")
+        files["rerun"] = str(rrd)
+    result = _combine(exp, exp_path, out, man, stages, truth=truth,
+                      wall_s=time.time() - t_run)
+    _write_json(res_json, result)
+    return RunResult(out=out, result=result, stages=stages, files=files)
+
+
+# --------------------------------------------------------------------------- export
+def _final_params(inv_doc: Mapping[str, Any], diag: Mapping[str, Any] | None) -> dict:
+    p = {k: float(v["value"]) for k, v in inv_doc["parameters"].items()}
+    if diag and diag.get("params_after"):
+        p.update({k: float(v) for k, v in diag["params_after"].items()})
+    return p
+
+
+def _export(exp: Any, exp_path: Path, traj: Path, inv_json: Path, diag_json: Path | None,
+            fdir: Path, *, mesh: Sequence[int] | None, levels: int) -> None:
+    """fit/fit.npz (observed, sigma, simulated before/after the diagnosis), fit/surface.npz
+    (the FE outer surface at every frame) and fit/mesh_final.vtu (the fitted mesh at the
+    peak lift, with the displacement)."""
+    from fem.forward import ALIASES, ForwardModel
+    from fem.mesh import write_mesh
+    from softscope.commands.invert import read_trajectories
+
+    inv_doc = json.loads(inv_json.read_text())
+    diag = json.loads(diag_json.read_text()) if diag_json is not None else None
+    base = {ALIASES.get(k, k): float(v["value"]) for k, v in inv_doc["parameters"].items()}
+    final = {ALIASES.get(k, k): v for k, v in _final_params(inv_doc, diag).items()}
+    problem = exp.to_problem(mesh=tuple(mesh) if mesh else None, levels=levels)
+    model = ForwardModel(problem)
+    src = diag_json.parent / "fit.npz" if diag_json is not None else None
+    if src is not None and src.exists():
+        shutil.copyfile(src, fdir / "fit.npz")
+    else:
+        y, s = read_trajectories(traj, exp)
+        sim = model(base)["pins"]
+        r = (y - sim) / np.where(np.isnan(s), 1.0, s)
+        np.savez_compressed(fdir / "fit.npz", times_s=exp.frame_times,
+                            lift_mm=np.asarray(exp.load.lift_mm, float),
+                            pin_names=np.array(exp.pins.pin_names), observed=y, sigma=s,
+                            simulated_base=sim, simulated_final=sim, residual_before=r,
+                            residual_after=r)
+    try:
+        pb = model.predict(base, full_field=True)
+        pf = pb if final == base else model.predict(final, full_field=True)
+    except SoftscopeError as exc:
+        raise ComputationError(f"the fitted model could not be solved for the outputs: "
+                               f"{exc}") from None
+    m = model.mesh()
+    tris = m.boundary_triangles()
+    used = np.unique(tris)
+    remap = -np.ones(m.n_nodes, int)
+    remap[used] = np.arange(used.size)
+    F = pb["u"].shape[0]
+    idx = np.unique(np.linspace(0, F - 1, min(F, 60)).round().astype(int))
+    X = m.points[used]
+    np.savez_compressed(fdir / "surface.npz", faces=remap[tris], frame_index=idx,
+                        vertices_base=X[None] + pb["u"][idx][:, used],
+                        vertices_final=X[None] + pf["u"][idx][:, used])
+    peak = int(np.argmax(np.asarray(exp.load.lift_mm, float)))
+    write_mesh(fdir / "mesh_final.vtu", m, displacement=pf["u"][peak])
+
+
+# --------------------------------------------------------------------------- result
+def _truth_params(truth: str | Path | None) -> dict[str, float] | None:
+    if not truth:
+        return None
+    try:
+        doc = json.loads(Path(truth).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"{truth}: not a readable truth.json ({exc})") from None
+    p = doc.get("params", {})
+    out = {k: float(v) for k, v in p.items() if isinstance(v, (int, float))}
+    out["_effects"] = doc.get("effects", {})
+    return out
+
+
+def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
+             stages: Mapping[str, Any], *, truth: Any, wall_s: float) -> dict[str, Any]:
+    """The run's ``result.json``: final parameters with sigma and status, the base fit,
+    the diagnosis, tracking and calibration figures, provenance."""
+    from softscope import __version__
+
+    def read(p: Path) -> Any:
+        try:
+            return json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+
+    cal = read(out / "calibrate" / "calib.json") or {}
+    trk = read(out / "track" / "tracking_summary.json")
+    inv = read(out / "invert" / "result.json")
+    dia = read(out / "diagnose" / "diagnosis.json")
+    doc: dict[str, Any] = {"format": "softscope-result/1", "experiment": str(exp_path)}
+    rep = cal.get("report", {}) if isinstance(cal, dict) else {}
+    doc["calibration"] = {k: rep.get(k) for k in ("rms_left", "rms_right", "stereo_rms",
+                                                  "baseline_mm", "rejected", "n_views")
+                          if k in rep}
+    doc["tracking"] = trk
+    params: dict[str, Any] = {}
+    if inv:
+        params = {k: dict(v) for k, v in inv["parameters"].items()}
+        doc["base_fit"] = {"parameters": inv["parameters"], "reduced_chi2":
+                           inv.get("reduced_chi2"), "evaluations": inv.get("evaluations"),
+                           "combinations": inv.get("combinations"),
+                           "summary": inv.get("summary")}
+    if dia:
+        doc["diagnosis"] = dia
+        after = dia.get("final_parameters") or {
+            k: {"value": v, "unit": params.get(k, {}).get("unit", ""),
+                "status": "fitted with the effect"}
+            for k, v in (dia.get("params_after") or {}).items()}
+        for k, v in after.items():
+            params[k] = dict(v) if isinstance(v, dict) else {"value": v}
+    doc["parameters"] = params
+    tp = _truth_params(truth)
+    if tp:
+        cmp = {}
+        for k, v in params.items():
+            t = tp.get(k)
+            if t is not None and isinstance(v.get("value"), (int, float)) and t != 0:
+                cmp[k] = {"truth": t, "value": v["value"],
+                          "rel_error": (v["value"] - t) / t}
+        base = (doc.get("base_fit") or {}).get("parameters", {})
+        for k, v in base.items():
+            if k in cmp:
+                cmp[k]["base_value"] = v["value"]
+                cmp[k]["base_rel_error"] = (v["value"] - cmp[k]["truth"]) / cmp[k]["truth"]
+        doc["truth"] = {"parameters": cmp, "effects": tp.get("_effects", {})}
+    doc["summary"] = _summary(doc)
+    doc["provenance"] = {"softscope": __version__, "inputs": man.doc.get("inputs"),
+                         "options": man.doc.get("options"),
+                         "input_sha256": {k: digest(Path(v)) for k, v in
+                                          (man.doc.get("inputs") or {}).items()
+                                          if v and Path(v).is_file()},
+                         "stages": {k: {kk: vv for kk, vv in v.items() if kk != "outputs"}
+                                    for k, v in stages.items()},
+                         "wall_time_s": wall_s, "versions": _versions()}
+    return doc
+
+
+def _versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {}
+    for name in ("numpy", "scipy", "opencv-contrib-python-headless", "scikit-learn",
+                 "rerun-sdk", "numba"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            pass
+    import platform
+
+    out["python"] = platform.python_version()
+    return out
+
+
+def _fmt_value(v: Mapping[str, Any]) -> str:
+    val = v.get("value")
+    if not isinstance(val, (int, float)):
+        return str(val)
+    s = f"{val:.4g} {v.get('unit', '')}".strip()
+    st = v.get("status")
+    if v.get("factor"):
+        s += f" x/ {v['factor']:.3g}"
+    elif v.get("sigma") is not None:
+        s += f" +- {v['sigma']:.2g}"
+    if st and st != "identified":
+        s += f" ({st})"
+    return s
+
+
+def _summary(doc: Mapping[str, Any]) -> str:
+    lines = []
+    trk = doc.get("tracking") or {}
+    if trk:
+        lines.append(f"tracking: {trk.get('pin_frames_3d')} of {trk.get('pin_frames_total')} "
+                     f"pin-frames in 3D; frame: {trk.get('frame_defined_by', '?')}")
+    cal = doc.get("calibration") or {}
+    if cal.get("stereo_rms") is not None:
+        lines.append(f"calibration: stereo RMS {cal['stereo_rms']:.3f} px, baseline "
+                     f"{cal.get('baseline_mm', float('nan')):.2f} mm")
+    base = (doc.get("base_fit") or {})
+    if base:
+        rc = base.get("reduced_chi2")
+        lines.append(f"base fit ({base.get('evaluations')} simulations"
+                     + (f", reduced chi2 {rc:.3g}" if rc is not None else "") + "):")
+        for k, v in base["parameters"].items():
+            lines.append(f"  {k} = {_fmt_value(v)}")
+        for c in base.get("combinations") or []:
+            if isinstance(c, dict) and c.get("text"):
+                lines.append(f"  {c['text']}")
+    dia = doc.get("diagnosis")
+    if dia:
+        lines.append("diagnosis: " + str(dia.get("message", dia.get("verdict", ""))))
+        if dia.get("final_parameters"):
+            lines.append("after the diagnosis:")
+            for k, v in dia["final_parameters"].items():
+                lines.append(f"  {k} = {_fmt_value(v if isinstance(v, dict) else {'value': v})}")
+    tr = doc.get("truth")
+    if tr:
+        lines.append("against the truth (data_synth; effects "
+                     f"{tr.get('effects') or 'none'}):")
+        for k, c in tr["parameters"].items():
+            b = (f"base {c['base_rel_error'] * 100:+.2f} %, " if "base_rel_error" in c
+                 else "")
+            lines.append(f"  {k}: truth {c['truth']:.4g}, {b}final "
+                         f"{c['rel_error'] * 100:+.2f} %")
+    return "\n".join(lines)
+
+
+def load_run(out: str | Path) -> RunResult:
+    """Open a finished (or partial) run folder: its ``result.json`` and stage records."""
+    out = Path(out)
+    res = out / "result.json"
+    if not res.exists():
+        raise InputError(f"{out}: no result.json (not a softscope run folder, or the run "
+                         "stopped before the inversion)")
+    man = _Manifest(out)
+    return RunResult(out=out, result=json.loads(res.read_text()),
+                     stages=man.doc.get("stages", {}))
