@@ -8,7 +8,11 @@ Layout of ``out/``::
     calib/left/NNNN.png, calib/right/NNNN.png, calib/board.json, calib/truth.json
     experiment.toml            what the user knows: geometry, pins' material coordinates,
                                boundary conditions, the reported load history, the board,
-                               the unknowns with ranges. Never the concealed effects.
+                               the unknowns with ranges, the load cell's file
+                               (``[observations]``). Never the concealed effects.
+    force.csv                  the load cell (FE truth only): the lifted support's vertical
+                               reaction per frame with load-cell noise,
+                               ``frame,time_s,force_N,sigma_N``
     truth_surface.npz          optional: the deformed surface per frame (``surface=True``)
     truth.json                 cameras, pin positions per frame (specimen frame), their
                                projections and visibility per camera, the parameters, the
@@ -34,6 +38,51 @@ from data_synth.state import Truth, as_truth
 from softscope.errors import ComputationError, InputError
 
 TRUTH_FORMAT = "softscope-synth-truth/1"
+FORCE_FILE = "force.csv"
+#: the synthetic load cell's 1-sigma per reading, N: white Gaussian noise of a 50 N
+#: strain-gauge cell at 0.04 % of its full scale (the experiment beam's peak is ~13 N)
+LOAD_CELL_SIGMA_N = 0.02
+
+
+def truth_force(scene: Scene, truth: Truth) -> np.ndarray | None:
+    """The truth's load-cell force (F,) N: the lifted support's vertical reaction at the
+    frames, or None for a truth without one (the kinematic stand-in).
+
+    Taken from ``truth.params["force_N"]`` when the truth carries it; otherwise the FE
+    truth is solved once more on its own mesh (``truth.params["truth_mesh"]``) for it.
+    """
+    f = truth.params.get("force_N")
+    if f is not None:
+        f = np.asarray(f, float).ravel()
+        if f.shape != (len(truth.times),):
+            raise InputError(f"truth: force_N has {f.size} values for {len(truth.times)} "
+                             "frames")
+        return f
+    if truth.model != "fem":
+        return None
+    from data_synth.truth import effect_parameters, problem_from_scene
+    from fem.forward import ForwardModel
+
+    mesh = truth.params.get("truth_mesh")
+    problem = problem_from_scene(scene, None if mesh is None else tuple(int(v) for v in mesh))
+    out = ForwardModel(problem).predict(effect_parameters(scene))
+    return None if "force" not in out else np.asarray(out["force"], float)
+
+
+def load_cell_reading(force: np.ndarray, seed: int,
+                      sigma_n: float = LOAD_CELL_SIGMA_N) -> np.ndarray:
+    """The true force plus the load cell's noise, drawn from ``(seed, "load cell")``."""
+    rng = np.random.default_rng([int(seed), 0x10AD_CE11])
+    return np.asarray(force, float) + sigma_n * rng.standard_normal(np.shape(force))
+
+
+def write_force_csv(path: str | Path, times: np.ndarray, force: np.ndarray,
+                    sigma_n: float) -> None:
+    """``frame,time_s,force_N,sigma_N`` (what ``softscope invert --force`` reads)."""
+    lines = ["frame,time_s,force_N,sigma_N"]
+    lines += [f"{i},{float(t):.6f},{float(f):.6f},{sigma_n:g}"
+              for i, (t, f) in enumerate(zip(times, force))]
+    Path(path).write_text("\n".join(lines) + "\n")
 
 
 def simulate_truth(scene: Scene, model: str = "fem") -> Truth:
@@ -212,6 +261,8 @@ def experiment_document(scene: Scene, files: dict[str, Any],
                             "x_max_mm": scene.stiff_box.x_max_mm}
     if not doc["boundary_conditions"]:
         del doc["boundary_conditions"]
+    if files.get("observations"):
+        doc["observations"] = dict(files["observations"])
     return doc
 
 
@@ -304,7 +355,14 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
             "n_views": scene.board.n_views}
     t_calib = time.perf_counter() - t2
 
-    files = {"video": video, "calibration": calib_files}
+    files: dict[str, Any] = {"video": video, "calibration": calib_files}
+    t3 = time.perf_counter()
+    force = truth_force(scene, truth)
+    if force is not None:
+        measured = load_cell_reading(force, seed)
+        write_force_csv(out / FORCE_FILE, truth.times, measured, LOAD_CELL_SIGMA_N)
+        files["observations"] = {"force_csv": FORCE_FILE, "force_sigma_n": LOAD_CELL_SIGMA_N}
+    t_force = time.perf_counter() - t3
     (out / "experiment.toml").write_text(
         "# softscope experiment file (what the experimenter knows). Units in key names.\n"
         + tomli_w.dumps(_toml_safe(experiment_document(scene, files, truth.times))))
@@ -320,6 +378,9 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
         "lift_mm": (np.asarray(truth.lift_mm, float) if truth.lift_mm is not None
                     else reported).tolist(),
         "lift_reported_mm": reported.tolist(),
+        "force_N": None if force is None else np.asarray(force, float).tolist(),
+        "force_measured_N": None if force is None else measured.tolist(),
+        "load_cell_sigma_N": None if force is None else LOAD_CELL_SIGMA_N,
         "pins_material_mm": scene.pins.array().tolist(),
         "pins_mm": np.asarray(truth.pins, float).tolist(),
         "pin_normals": np.asarray(truth.pin_normals, float).tolist(),
@@ -352,7 +413,7 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
             "truth_model": truth.model, "effects": doc["effects"],
             "files": sorted(str(p.relative_to(out)) for p in out.iterdir()),
             "seconds": {"truth": t_truth, "render": t_render, "calibration": t_calib,
-                        "total": time.perf_counter() - t0},
+                        "force": t_force, "total": time.perf_counter() - t0},
             "frame_pairs_per_s": F / max(t_render, 1e-9)}
 
 

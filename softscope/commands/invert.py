@@ -17,7 +17,10 @@ filled in; a (frame, pin) row that is absent counts as not seen too. ``sx_mm`` .
 1-sigma uncertainties (``--sigma-mm`` stands in where they are empty).
 
 ``--force CSV``: ``frame,time_s,force_N[,sigma_N]`` (the lifted support's vertical
-reaction, N; ``--force-sigma-n`` where ``sigma_N`` is absent or empty).
+reaction, N; ``--force-sigma-n`` where ``sigma_N`` is absent or empty). Without
+``--force``, the experiment file's ``[observations]`` ``force_csv`` (relative to the
+experiment file; ``force_sigma_n`` as the default sigma) is used when it names one, as
+in the datasets ``softscope synth`` writes.
 """
 
 from __future__ import annotations
@@ -56,7 +59,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output directory: result.json and journal.sqlite")
     p.add_argument("--force", metavar="CSV", help="load-cell force: frame,time_s,force_N"
-                   "[,sigma_N]; without it the moduli's common scale is not identifiable")
+                   "[,sigma_N] (default: the experiment file's observations.force_csv); "
+                   "without any, the moduli's common scale is not identifiable")
     p.add_argument("--workers", type=int, default=2, metavar="N",
                    help="local worker processes (default 2; 1 = in this process)")
     p.add_argument("--scheduler", metavar="ADDRESS",
@@ -275,7 +279,17 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     exp = load_experiment(exp_path)
     y, s = read_trajectories(obs_path, exp, sigma_mm)
     blocks = [ObservationBlock("pins", y, np.where(np.isnan(y), 1.0, s))]
+    force_source = None if force is None else "--force"
+    if force is None and exp.observations.force_csv is not None:
+        force = exp.force_path(exp_path)
+        force_source = f"{exp_path}: observations.force_csv"
+        if not force.is_file():
+            raise InputError(f"{exp_path}: observations.force_csv: {force} not found (give "
+                             "--force, or fix the path; it is relative to the experiment "
+                             "file)")
     if force is not None:
+        if force_sigma_n is None:
+            force_sigma_n = exp.observations.force_sigma_n
         fy, fs = read_force(force, exp, force_sigma_n)
         blocks.append(ObservationBlock("force", fy, np.where(np.isnan(fy), 1.0, fs)))
     obs = Observations(blocks)
@@ -327,6 +341,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         "inputs": {"experiment": str(exp_path), "experiment_sha256": _sha256(exp_path),
                    "observed": str(obs_path), "observed_sha256": _sha256(obs_path),
                    "force": None if force is None else str(force),
+                   "force_source": force_source,
+                   **({} if force is None else {"force_sha256": _sha256(Path(force))}),
                    "n_observed": obs.n_observed, "n_missing": obs.n_missing},
         "model": {"mesh": list(problem.mesh), "levels": levels,
                   "material": problem.material, "inclusion": problem.inclusion,
@@ -354,8 +370,16 @@ def _fmt_params(params: dict[str, Any] | None) -> str:
 
 def run(args: argparse.Namespace, ctx: Any) -> int:
     if args.force is None:
-        ctx.info("softscope invert: no --force given: under displacement control the moduli's "
-                 "common scale is then not identifiable (only their ratios are)")
+        from softscope.experiment import load_experiment
+
+        exp = load_experiment(args.experiment)
+        if exp.observations.force_csv is None:
+            ctx.info("softscope invert: no --force given and the experiment file names no "
+                     "observations.force_csv: under displacement control the moduli's common "
+                     "scale is then not identifiable (only their ratios are)")
+        else:
+            ctx.detail(f"softscope invert: load cell from {exp.force_path(args.experiment)} "
+                       "(the experiment file's observations.force_csv)")
     bar = ctx.progress(total=args.budget, desc="invert", unit="sim")
 
     def on_progress(p: Any) -> None:
