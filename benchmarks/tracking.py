@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tracking.experiment import load_experiment  # noqa: E402
+from tracking.experiment import experiment_info  # noqa: E402
 from tracking.pipeline import load_cameras, track_stereo  # noqa: E402
 from tracking.track2d import MISSED, PinTracker  # noqa: E402
 from tracking.triangulate import triangulate  # noqa: E402
@@ -154,7 +154,7 @@ def main() -> None:
     else:
         ds = args.data
     truth = json.loads((ds / "truth.json").read_text())
-    info = load_experiment(ds / "experiment.toml")
+    info = experiment_info(ds / "experiment.toml")
     cams_true = tuple(load_cameras(ds / "truth.json"))
 
     fps_avi, left = decode_speed(ds / "left.avi")

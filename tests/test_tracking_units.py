@@ -13,7 +13,7 @@ import pytest
 from calibration.camera import Camera, look_at, rodrigues
 from softscope.errors import ComputationError, InputError
 from tracking.detect import DetectorConfig, detect, estimate_radius
-from tracking.experiment import ExperimentInfo, load_experiment
+from tracking.experiment import ExperimentInfo, experiment_info
 from tracking.register import kabsch, register_clamped, register_kabsch, registration_function
 from tracking.video import check_pair, open_frames
 
@@ -187,36 +187,47 @@ def test_stereo_match_uses_pin_spacing_when_epipolar_lines_coincide():
 
 # --------------------------------------------------------------------------- inputs
 def test_experiment_reader_names_the_file_and_field(tmp_path):
+    # one schema, one reader (softscope.experiment): its messages name file and field
     p = tmp_path / "exp.toml"
     p.write_text("[specimen]\nlength_mm = 100\n")
-    with pytest.raises(InputError, match="exp.toml.*pins"):
-        load_experiment(p)
+    with pytest.raises(InputError, match=r"exp.toml: specimen.width_mm: missing"):
+        experiment_info(p)
     p.write_text("this is = = not toml")
     with pytest.raises(InputError, match="not a valid TOML"):
-        load_experiment(p)
+        experiment_info(p)
     with pytest.raises(InputError, match="not found"):
-        load_experiment(tmp_path / "missing.toml")
+        experiment_info(tmp_path / "missing.toml")
 
 
-def test_experiment_reader_understands_data_synth_layout(tmp_path):
+def _experiment_text(rows: str, bcs: str, video: str = "[video]\nfps = 30.0\n") -> str:
+    return f"""
+unknowns = [{{ name = "E_b", unit = "Pa", low = 1e5, high = 1e6, scale = "log" }}]
+[specimen]
+length_mm = 100.0
+width_mm = 25.0
+thickness_mm = 3.0
+[pins]
+material_mm = [{rows}]
+{video}
+{bcs}
+[load]
+times_s = [0.0, 0.5, 1.0]
+lift_mm = [0.0, 5.0, 10.0]
+"""
+
+
+def test_experiment_view_from_the_data_synth_layout(tmp_path):
+    from softscope.experiment import load_experiment
     from tracking.synthetic import pin_material
 
     X = pin_material()
     rows = ", ".join(f"[{a}, {b}, {c}]" for a, b, c in X)
     p = tmp_path / "e.toml"
-    p.write_text(f"""
-[specimen]
-length_mm = 100.0
-width_mm = 25.0
-[pins]
-material_mm = [{rows}]
-[video]
-fps = 30.0
+    p.write_text(_experiment_text(rows, """
 [[boundary_conditions]]
 type = "clamp"
 x_min_mm = 0.0
 x_max_mm = 10.0
-motion = "fixed"
 [[boundary_conditions]]
 type = "clamp"
 x_min_mm = 90.0
@@ -225,11 +236,30 @@ motion = "fixed"
 [[boundary_conditions]]
 type = "pusher"
 center_x_mm = 50.0
-motion = "lift"
-""")
-    info = load_experiment(p)
-    assert info.n_pins == 19 and info.clamp_x == (10.0, 90.0)
+width_x_mm = 6.0
+"""))
+    info = experiment_info(p)
+    assert info.n_pins == 19 and info.clamp_x == (10.0, 90.0) and info.source == str(p)
     assert info.actuator_x == 50.0 and info.fps == 30.0 and info.width_mm == 25.0
+    assert np.allclose(info.actuator_direction, [0, 0, 1])
+    assert np.array_equal(info.pins_X, X) and info.pin_names[3] == "pin3"
+    # the same view from an Experiment object the caller already holds
+    assert experiment_info(load_experiment(p)).clamp_x == (10.0, 90.0)
+    # an end lifted by a clamp (the paper beam): the actuator is that clamp, the frame
+    # rate comes from the load history's (uniform) times when [video] has none
+    p.write_text(_experiment_text(rows, """
+[[boundary_conditions]]
+type = "clamp"
+x_min_mm = 0.0
+x_max_mm = 0.0
+[[boundary_conditions]]
+type = "clamp"
+x_min_mm = 100.0
+x_max_mm = 100.0
+motion = "lift"
+""", video=""))
+    info = experiment_info(p)
+    assert info.clamp_x == (0.0,) and info.actuator_x == 100.0 and info.fps == 2.0
 
 
 def test_unreadable_video_and_mismatched_pairs(tmp_path):

@@ -10,9 +10,9 @@ specimen, z up), with covariances and a quality flag per pin-frame::
 See docs/tracking.md for the method (why the frame is not a Kabsch fit of frame 0).
 """
 
-from tracking.experiment import ExperimentInfo, load_experiment
+from tracking.experiment import ExperimentInfo, experiment_info
 from tracking.pipeline import TrackResult, load_cameras, track_files, track_stereo
 from tracking.register import Registration, register_clamped, registration_function
 
-__all__ = ["ExperimentInfo", "load_experiment", "TrackResult", "load_cameras", "track_files",
+__all__ = ["ExperimentInfo", "experiment_info", "TrackResult", "load_cameras", "track_files",
            "track_stereo", "Registration", "register_clamped", "registration_function"]

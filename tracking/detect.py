@@ -23,9 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.special import erfc
 
-_SQRT_PI = float(np.sqrt(np.pi))
 ROBUST = True
 
 
@@ -176,7 +174,7 @@ def _crop(image: np.ndarray, roi: tuple[int, int, int, int] | None
     return image[y0:y1, x0:x1], x0, y0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
     """Blurred elliptical disc on a tilted-plane background; fills F (m,) and, if
     ``want_j``, J (m, 10)."""
@@ -236,10 +234,10 @@ def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
         J[i, 9] = ys
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
-    """Per-pin robust Levenberg-Marquardt of the disc model (the same algorithm as the
-    numpy path of :func:`fit_pins`, one pin at a time, compiled)."""
+    """Per-pin robust Levenberg-Marquardt of the disc model (the same iteration as the
+    Gaussian model's numpy path in :func:`fit_pins`, one pin at a time, compiled)."""
     n, m = Z.shape
     npar = 10
     cov = np.full((n, 2, 2), np.nan)
@@ -431,32 +429,11 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
         q = dx * gx + dy * gy
         aa, bb = th[:, 5:6], th[:, 6:7]
         J = np.empty(th.shape[:1] + (m, npar))
-        # dq/dtheta and (for the disc) dgx, dgy/dtheta for cx cy A11 A12 A22
+        # the Gaussian model (the disc model is the compiled _disc_model / _lm_disc)
         dq = (-2 * gx, -2 * gy, dx * dx, 2 * dx * dy, dy * dy)
-        if gauss:
-            S = np.exp(-0.5 * np.maximum(q, 0.0))
-            for i in range(5):
-                J[:, :, i] = aa * (-0.5 * S) * dq[i]
-        else:
-            # Blurred elliptical disc: the edge blur is isotropic in pixels, so the profile
-            # is a function of the (first-order) pixel distance to the ellipse,
-            # dist = (q - 1) / |grad q|, not of the normalised radius.
-            kap = np.exp(th[:, 7:8])
-            nrm = 2 * np.sqrt(gx * gx + gy * gy) + 1e-3
-            dist = (q - 1.0) / nrm
-            zz = np.clip(kap * dist, -6.0, 6.0)
-            live = np.abs(kap * dist) < 6.0
-            S = 0.5 * erfc(zz)
-            gz = np.where(live, np.exp(-zz * zz) / _SQRT_PI, 0.0)
-            dS_ddist = -kap * gz
-            zero = np.zeros_like(dx)
-            dgx = (-A11 + zero, -A12 + zero, dx, dy, zero)
-            dgy = (-A12 + zero, -A22 + zero, zero, dx, dy)
-            inv_n = 1.0 / nrm
-            for i in range(5):
-                dn = 4 * (gx * dgx[i] + gy * dgy[i]) * inv_n  # d|grad q| (= d nrm)
-                J[:, :, i] = aa * dS_ddist * (dq[i] * inv_n - dist * dn * inv_n)
-            J[:, :, 7] = aa * (-gz * zz)
+        S = np.exp(-0.5 * np.maximum(q, 0.0))
+        for i in range(5):
+            J[:, :, i] = aa * (-0.5 * S) * dq[i]
         J[:, :, 5] = S
         J[:, :, 6] = 1.0
         J[:, :, ig] = Xs
@@ -595,7 +572,7 @@ def seed_points(image: np.ndarray, radius_px: float, polarity: str, k_sigma: flo
 def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
            roi: tuple[int, int, int, int] | None = None, noise: float | None = None,
            near: np.ndarray | None = None, near_radius: np.ndarray | float | None = None,
-           max_seeds: int | None = None) -> Detections:
+           max_seeds: int | None = None, response: np.ndarray | None = None) -> Detections:
     """Detect pins in an image (or in ``roi = (x0, y0, x1, y1)``, px, end-exclusive).
 
     Parameters
@@ -609,6 +586,8 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         ``near_radius`` of one of them (the tracker's predictions), which is what keeps
         tracking fast.
     max_seeds : fit only the strongest seeds (None: all).
+    response : the band-pass of the ``roi`` crop at ``config.radius_px`` if already
+        computed (one response serves both polarities).
 
     Returns
     -------
@@ -623,7 +602,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
     sub, x0, y0 = _crop(image, roi)
     if sub.shape[0] < 5 or sub.shape[1] < 5:
         return Detections.empty()
-    resp = bandpass(sub, radius)
+    resp = bandpass(sub, radius) if response is None else response
     sig = noise if noise is not None else noise_level(resp)
     sign = 1.0 if pol == "bright" else -1.0
     seeds, _ = find_seeds(resp, radius, config.k_sigma * sig, sign)

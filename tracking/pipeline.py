@@ -18,7 +18,7 @@ import numpy as np
 from calibration.camera import Camera
 from softscope.errors import InputError
 from tracking.detect import DetectorConfig
-from tracking.experiment import ExperimentInfo, load_experiment
+from tracking.experiment import ExperimentInfo, experiment_info
 from tracking.register import Registration, register_clamped, registration_function
 from tracking.stereo import StereoMatch, match_tracks, triangulate_tracks
 from tracking.track2d import (GROSS, LOST, MISSED, ONE_VIEW, TrackerConfig, Tracks2D,
@@ -150,7 +150,7 @@ def track_stereo(left_frames: Iterable[np.ndarray], right_frames: Iterable[np.nd
                  names: tuple[str, str] = ("left", "right"),
                  detector: DetectorConfig = DetectorConfig(),
                  tracker: TrackerConfig = TrackerConfig(), allow_lost: bool = False,
-                 progress=None) -> TrackResult:
+                 progress=None, threads: int = 2) -> TrackResult:
     """Track, match, triangulate and register.
 
     Parameters
@@ -161,6 +161,9 @@ def track_stereo(left_frames: Iterable[np.ndarray], right_frames: Iterable[np.nd
     times : (F,) s (default: frame index / info.fps, or the index).
     allow_lost : if False, a pin lost for good raises InputError naming file and frame;
         if True it is reported in ``messages`` and stays NaN.
+    threads : 2 tracks the two cameras side by side (decoding, OpenCV and the compiled
+        fit release the GIL: about half the wall time on two free cores); 1 one after
+        the other. The results are the same.
 
     Returns
     -------
@@ -168,10 +171,8 @@ def track_stereo(left_frames: Iterable[np.ndarray], right_frames: Iterable[np.nd
     """
     P = info.n_pins
     _check_one_row(info)
-    left = track_frames(left_frames, P, n_frames=n_frames, detector=detector, config=tracker,
-                        name=names[0], progress=progress)
-    right = track_frames(right_frames, P, n_frames=n_frames, detector=detector,
-                         config=tracker, name=names[1], progress=progress)
+    left, right = _track_both(left_frames, right_frames, P, n_frames, detector, tracker,
+                              names, progress, threads)
     F = min(left.n_frames, right.n_frames)
     Xs = info.pins_X[np.argsort(info.pins_X[:, 0], kind="stable")]
     spacing = np.linalg.norm(np.diff(Xs, axis=0), axis=1)
@@ -206,6 +207,32 @@ def track_stereo(left_frames: Iterable[np.ndarray], right_frames: Iterable[np.nd
                        tri.residual_px[:, col], flags, uv, Y, reg, match,
                        {"left": left.quality[:F], "right": right.quality[:F]}, messages,
                        {"left": names[0], "right": names[1]})
+
+
+def _track_both(left_frames, right_frames, P: int, n_frames, detector, tracker, names,
+                progress, threads: int) -> tuple[Tracks2D, Tracks2D]:
+    """Both cameras' 2D tracks; side by side in two threads when ``threads >= 2`` (the
+    progress bar follows the left camera then)."""
+    def one(frames, name, prog):
+        return track_frames(frames, P, n_frames=n_frames, detector=detector, config=tracker,
+                            name=name, progress=prog)
+
+    if threads < 2:
+        return one(left_frames, names[0], progress), one(right_frames, names[1], progress)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:
+        fr = pool.submit(one, right_frames, names[1], None)
+        try:
+            fl = one(left_frames, names[0], progress)
+        except BaseException:
+            fr.cancel()
+            try:
+                fr.result()
+            except BaseException:
+                pass                # the left camera's error is the one reported
+            raise
+        return fl, fr.result()      # re-raises the right camera's error, if any
 
 
 def _check_one_row(info: ExperimentInfo) -> None:
@@ -277,13 +304,14 @@ def load_cameras(path: str | Path) -> tuple[Camera, Camera]:
 
 
 def track_files(left: str | Path, right: str | Path, calib: str | Path,
-                experiment: str | Path | ExperimentInfo, *, fps: float | None = None,
+                experiment: Any, *, fps: float | None = None,
                 truncate: bool = False, detector: DetectorConfig = DetectorConfig(),
                 tracker: TrackerConfig = TrackerConfig(), allow_lost: bool = False,
                 progress=None) -> TrackResult:
     """:func:`track_stereo` on files: two videos (or image folders), a calibration, an
-    experiment file."""
-    info = experiment if isinstance(experiment, ExperimentInfo) else load_experiment(experiment)
+    experiment (a file path, a :class:`softscope.experiment.Experiment` or an
+    :class:`ExperimentInfo`)."""
+    info = experiment_info(experiment)
     cams = load_cameras(calib)
     L = open_frames(left, fps or info.fps)
     R = open_frames(right, fps or info.fps)

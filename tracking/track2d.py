@@ -179,21 +179,40 @@ class PinTracker:
 
         The pins are n identical blobs; texture, rig corners and reflections are not. For
         each candidate scale and polarity, the n detections with the tightest spread of
-        fitted radii and contrasts score; the tightest wins.
+        fitted radii and contrasts score; the tightest wins. One band-pass serves both
+        polarities; scales of 4 px and more are scanned on a half-size image (a quarter of
+        the pixels; only the radius and contrast are compared here, the pins' centres
+        come from the full-size detection afterwards).
         """
+        import cv2
+
         n = self.n_pins
         best = (np.inf, 3.0, "dark")
         scales = (radius,) if radius else (1.5, 2.2, 3.2, 4.5, 6.5, 9.5)
+        pols = [p for p in ("dark", "bright") if polarity in ("auto", p)]
+        img = np.asarray(image, np.float32)
+        half = None
         for r in scales:
-            for pol in ("dark", "bright"):
-                if polarity not in ("auto", pol):
-                    continue
-                det = detect(image, DetectorConfig(radius_px=r, polarity=pol), roi=self.roi0,
-                             max_seeds=4 * n + 20)
+            if r >= 4.0 and min(img.shape) >= 64:
+                if half is None:
+                    half = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2),
+                                      interpolation=cv2.INTER_AREA)
+                im, k = half, 2.0
+            else:
+                im, k = img, 1.0
+            roi = None if self.roi0 is None else tuple(int(v / k) for v in self.roi0)
+            sub = im if roi is None else im[max(0, roi[1]):roi[3], max(0, roi[0]):roi[2]]
+            if sub.shape[0] < 5 or sub.shape[1] < 5:
+                continue
+            resp = bandpass(sub, r / k)
+            sig = noise_level(resp)
+            for pol in pols:
+                det = detect(im, DetectorConfig(radius_px=r / k, polarity=pol, iterations=8),
+                             roi=roi, max_seeds=4 * n + 20, noise=sig, response=resp)
                 if len(det) < n:
                     continue
                 order = np.argsort(det.radius)
-                rs = det.radius[order]
+                rs = k * det.radius[order]
                 amp = np.abs(det.amplitude[order])
                 for i in range(len(rs) - n + 1):
                     rw = rs[i:i + n]
