@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -84,6 +85,47 @@ def blob_detector_accuracy(img: np.ndarray, truth_px: np.ndarray) -> tuple[float
     return (float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan")), len(e)
 
 
+# Run by the aniposelib interpreter (a separate venv: aniposelib pulls the non-headless
+# OpenCV wheel, so it never shares an environment with softscope). Reads the cameras as
+# aniposelib TOML (written by calibration.group.CameraGroup.to_aniposelib_toml) and the
+# 2D points (C, N, 2); writes the 3D points of CameraGroup.triangulate (DLT on
+# cv2.undistortPoints) and its time after a warm-up call.
+_ANIPOSE_CHILD = r"""
+import sys, time, numpy as np
+from aniposelib.cameras import CameraGroup
+cg = CameraGroup.load(sys.argv[1])
+d = np.load(sys.argv[2])
+uv = d["uv"]
+cg.triangulate(uv[:, :4].copy())                      # warm-up (jax compile)
+t = time.perf_counter(); X = cg.triangulate(uv.copy()); dt = time.perf_counter() - t
+out = {"X": X, "seconds": dt}
+import aniposelib
+out["version"] = np.array(getattr(aniposelib, "__version__", "?"))
+np.savez(sys.argv[3], **out)
+"""
+
+
+def aniposelib_triangulate(python: str, cams, uv: np.ndarray) -> dict:
+    """Triangulate ``uv`` (C, N, 2) with aniposelib in its own interpreter ``python``."""
+    import subprocess
+
+    from calibration.group import CameraGroup
+
+    with tempfile.TemporaryDirectory() as td:
+        td = Path(td)
+        CameraGroup(tuple(cams)).to_aniposelib_toml(td / "cams.toml")
+        np.savez(td / "in.npz", uv=uv)
+        (td / "child.py").write_text(_ANIPOSE_CHILD)
+        r = subprocess.run([python, str(td / "child.py"), str(td / "cams.toml"),
+                            str(td / "in.npz"), str(td / "out.npz")], capture_output=True,
+                           text=True, timeout=1800)
+        if r.returncode != 0:
+            raise RuntimeError(r.stderr.strip().splitlines()[-1] if r.stderr.strip()
+                               else f"exit {r.returncode}")
+        z = np.load(td / "out.npz")
+        return {k: (z[k] if z[k].ndim else z[k].item()) for k in z.files}
+
+
 def own_calibration(ds: Path):
     """Calibrate from the dataset's calibration frames with the calibration package."""
     import cv2
@@ -107,7 +149,7 @@ def end_to_end(cams, info, left, right, truth: dict) -> dict:
     dt = time.perf_counter() - t
     T = np.asarray(truth["pins_mm"])
     err = np.linalg.norm(res.X - T, axis=-1)
-    out = {"rms_3d_mm": float(np.sqrt(np.nanmean(err ** 2))),
+    out = {"result": res, "rms_3d_mm": float(np.sqrt(np.nanmean(err ** 2))),
            "max_3d_mm": float(np.nanmax(err)),
            "seconds": dt, "frame_defined_by": res.registration.defined_by,
            "registration_residual_mm": res.registration.residual_mm}
@@ -142,6 +184,9 @@ def main() -> None:
     ap.add_argument("--supersample", type=int, default=3)
     ap.add_argument("--no-own-calib", action="store_true",
                     help="skip rendering calibration frames and calibrating")
+    ap.add_argument("--aniposelib-python", metavar="PY",
+                    help="python of a separate venv with aniposelib (side-by-side "
+                         "triangulation); default $SOFTSCOPE_ANIPOSELIB_PYTHON, else skipped")
     args = ap.parse_args()
 
     tmp = None
@@ -216,15 +261,45 @@ def main() -> None:
     pred = float(np.sqrt(np.mean(np.einsum("nii->n", tri.cov))))
     print(f"triangulation ({len(T)} points, 0.03 px noise): {rms_tri:.4f} mm RMS "
           f"(predicted {pred:.4f} mm with sigma 0.05 px), {1e6 * dt / len(T):.1f} us/point")
-    try:
-        import aniposelib  # noqa: F401
-
-        print("aniposelib: installed, comparison not implemented in this benchmark")
-    except ImportError:
-        print("aniposelib: not installed (it pulls the non-headless OpenCV; never a runtime "
-              "dependency), no side-by-side figure")
+    anipose_py = args.aniposelib_python or os.environ.get("SOFTSCOPE_ANIPOSELIB_PYTHON")
+    if not anipose_py:
+        print("aniposelib: skipped (give --aniposelib-python PATH or "
+              "$SOFTSCOPE_ANIPOSELIB_PYTHON: an interpreter of a separate venv with "
+              "aniposelib, which pulls the non-headless OpenCV and is never a dependency)")
+    elif not Path(anipose_py).exists():
+        print(f"aniposelib: skipped ({anipose_py} does not exist)")
+        anipose_py = None
+    else:
+        try:
+            a = aniposelib_triangulate(anipose_py, cams_true, uvn)
+        except Exception as exc:
+            print(f"aniposelib: skipped (it failed: {exc})")
+            anipose_py = None
+        else:
+            rms_a = float(np.sqrt(np.nanmean(np.sum((a["X"] - T) ** 2, -1))))
+            print(f"aniposelib {a['version']} triangulate (same points, same cameras as "
+                  f"aniposelib TOML): {rms_a:.4f} mm RMS, {1e6 * a['seconds'] / len(T):.1f} "
+                  "us/point")
 
     r = end_to_end(cams_true, info, left, right, truth)
+    if anipose_py:
+        # The same 2D detections (this tracker's, lossless video) triangulated both ways.
+        res = r["result"]
+        F, P = res.uv.shape[1:3]
+        uv2 = res.uv.reshape(2, F * P, 2)
+        both = np.isfinite(uv2[..., 0]).all(0)
+        Tt = np.asarray(truth["pins_mm"]).reshape(-1, 3)
+        t = time.perf_counter()
+        ours = triangulate(cams_true, uv2[:, both])
+        dt_ours = time.perf_counter() - t
+        a = aniposelib_triangulate(anipose_py, cams_true, uv2[:, both])
+        e_o = np.sqrt(np.mean(np.sum((ours.X - Tt[both]) ** 2, -1)))
+        e_a = np.sqrt(np.nanmean(np.sum((a["X"] - Tt[both]) ** 2, -1)))
+        print(f"triangulation of the tracker's own 2D detections ({int(both.sum())} points, "
+              f"true cameras): softscope {e_o:.4f} mm RMS {1e6 * dt_ours / both.sum():.1f} "
+              f"us/point; aniposelib triangulate {e_a:.4f} mm "
+              f"{1e6 * a['seconds'] / both.sum():.1f} us/point")
+
     print(f"end to end, lossless, true cameras: 3D RMS {r['rms_3d_mm']:.4f} mm (max "
           f"{r['max_3d_mm']:.3f}, near rest {r['rms_3d_rest_mm']:.4f}), ID correct "
           f"{r['id_correct']:.4f}, swaps {r['swaps']}, missing {r['missing_pin_frames']}, "
