@@ -1,8 +1,8 @@
 """A small but complete softscope run directory, built from a rendered FE-truth recording.
 
 Used by the rerun-recording and report tests. Every stage runs for real on cheap settings:
-``data_synth`` renders the experiment beam (FE truth on its 100 x 10 x 4 mesh, gravity
-concealed, 15 frames at 960 x 600, 6 calibration views), then calibrate, track, invert
+``data_synth`` renders the experiment beam (FE truth on a 50 x 6 x 3 mesh, gravity
+concealed, 15 frames at 960 x 600, 5 calibration views), then calibrate, track, invert
 (a 20 x 3 x 2 mesh: never the truth's), diagnose (three candidates), the fit and the FE
 surface; ``run.json`` and ``result.json`` follow the pipeline's contract (docs/viewing.md).
 
@@ -21,8 +21,9 @@ import numpy as np
 _CACHE: dict[str, Path] = {}
 
 #: the scene of the fixture: cheap, all pins tracked in every frame
-OVERRIDES = {"fps": 5, "load.amplitude_mm": 12.0, "board.n_views": 6,
-             "cameras.width_px": 960, "cameras.height_px": 600, "cameras.focal_px": 1050.0}
+OVERRIDES = {"fps": 5, "load.amplitude_mm": 12.0, "board.n_views": 5,
+             "cameras.width_px": 960, "cameras.height_px": 600, "cameras.focal_px": 1050.0,
+             "truth_mesh": [50, 6, 3]}
 INV_MESH = (20, 3, 2)
 LEVELS = 8
 SURFACE_FRAMES = 5

@@ -116,6 +116,10 @@ class RunFiles:
 
     def npz(self, rel: str) -> dict[str, np.ndarray] | None:
         def load(p: Path) -> dict[str, np.ndarray]:
+            import zipfile
+
+            if not zipfile.is_zipfile(p):
+                raise ValueError("not an NPZ (zip) archive")
             with np.load(p, allow_pickle=False) as z:
                 return {k: z[k] for k in z.files}
         return self._get(rel, load)

@@ -1,0 +1,109 @@
+"""report.html of a run: one self-contained file (no external reference of any kind), with
+the figures embedded as PNG data URIs and the run's key numbers; a partial run (stages
+missing, a file corrupt) gives sections that say so instead of a crash.
+
+The run directory is a real one (tests/_run_fixture.py)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from softscope.cli import main
+from softscope.report import fmt, write_report
+
+from _run_fixture import run_dir as _build_run_dir
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    return _build_run_dir(tmp_path_factory)
+
+
+def images(text: str) -> list[bytes]:
+    srcs = re.findall(r"<img\b[^>]*\bsrc=\"([^\"]*)\"", text)
+    assert len(srcs) == text.count("<img"), "every <img> has a src"
+    out = []
+    for s in srcs:
+        assert s.startswith("data:image/png;base64,"), s[:60]
+        out.append(base64.b64decode(s.split(",", 1)[1]))
+    return out
+
+
+def assert_self_contained(text: str) -> None:
+    low = text.lower()
+    assert "http://" not in low and "https://" not in low
+    assert "<script" not in low and "<link" not in low and "@import" not in low
+    assert "url(" not in low
+    # every src= / href= is a data URI or an in-page anchor
+    for attr, val in re.findall(r"\b(src|href)=\"([^\"]*)\"", text):
+        assert val.startswith("data:") or val.startswith("#"), (attr, val[:60])
+
+
+def test_complete_run(run):
+    path = write_report(run)
+    assert path == run / "report.html"
+    text = path.read_text(encoding="utf-8")
+    assert_self_contained(text)
+    pngs = images(text)
+    # calibration, tracking, fit, BO convergence, residual maps
+    assert len(pngs) == 5
+    assert all(p.startswith(b"\x89PNG\r\n\x1a\n") and len(p) > 2000 for p in pngs)
+    result = json.loads((run / "result.json").read_text())
+    for name, p in result["parameters"].items():
+        assert f"{fmt(p['value'])}" in text, name
+        assert p["status"] in text
+    inv = json.loads((run / "invert" / "result.json").read_text())
+    assert fmt(inv["best_chi2"]) in text
+    diag = json.loads((run / "diagnose" / "diagnosis.json").read_text())
+    assert diag["verdict"] in text
+    for r in diag["ranking"]:
+        assert r["effect"] in text
+    calib = json.loads((run / "calibrate" / "calib.json").read_text())
+    assert fmt(calib["report"]["stereo_rms_px"]) in text
+    stages = json.loads((run / "run.json").read_text())["stages"]
+    for k, v in stages.items():
+        assert f"<td>{k}</td>" in text and fmt(v["wall_s"]) in text
+    for h in json.loads((run / "run.json").read_text())["input_sha256"].values():
+        assert h in text
+    assert "was not run" not in text
+
+
+def test_missing_stages_and_a_corrupt_file(run, tmp_path):
+    part = tmp_path / "partial"
+    shutil.copytree(run, part)
+    for d in ("track", "invert", "diagnose"):
+        shutil.rmtree(part / d)
+    (part / "result.json").unlink()
+    (part / "fit" / "fit.npz").write_bytes(b"\x00garbage")
+    out = tmp_path / "elsewhere" / "r.html"
+    assert write_report(part, out) == out
+    text = out.read_text(encoding="utf-8")
+    assert_self_contained(text)
+    assert len(images(text)) == 1          # the calibration figure only
+    assert "tracking was not run" in text
+    assert "track/trajectories.npz: not found" in text
+    assert "invert/journal.sqlite: not found" in text
+    assert "the diagnosis was not run" in text
+    assert "fit/fit.npz: unreadable" in text
+    assert "could not be drawn" not in text
+
+
+def test_an_empty_run_directory(tmp_path):
+    text = write_report(tmp_path).read_text(encoding="utf-8")
+    assert_self_contained(text)
+    assert text.count("was not run") >= 6 and "<img" not in text
+
+
+def test_report_command(run, tmp_path, capsys):
+    out = tmp_path / "cli.html"
+    assert main(["report", str(run), "--out", str(out), "--json", "-q"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["report"] == str(out) and out.stat().st_size == res["bytes"]
+    assert main(["report", str(tmp_path / "missing")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
