@@ -18,7 +18,7 @@ import io
 import math
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -364,40 +364,53 @@ def _summary(doc, files, run, result, inv, diag) -> None:
         doc.p(f"measured: {c.get('text') or c.get('label')}")
     d = diag or (result or {}).get("diagnosis")
     if d:
-        doc.raw(f'<p class="verdict">diagnosis: <b>{esc(d.get("verdict", "?"))}</b> - '
-                f'{esc(d.get("message", ""))}</p>')
+        doc.raw(f'<p class="verdict">diagnosis: {_verdict(d)}</p>')
     if not params and not d:
         doc.missing("the inversion", "neither result.json nor invert/result.json")
+    if (result or {}).get("summary"):
+        doc.raw(f"<pre>{html.escape(str(result['summary']))}</pre>")
 
 
 def _provenance(doc, files, run, result, inv) -> None:
     doc.h2("provenance", "Provenance")
     prov = (result or {}).get("provenance") or {}
-    versions = prov.get("versions") or (inv or {}).get("versions") or {}
-    seed = prov.get("seed", (run or {}).get("seed", (inv or {}).get("seed")))
+    versions = dict((inv or {}).get("versions") or {})
+    versions.update(prov.get("versions") or {})
+    if prov.get("softscope"):
+        versions.setdefault("softscope", prov["softscope"])
+    opts = prov.get("options") or (run or {}).get("options") or {}
+    seed = opts.get("seed", prov.get("seed", (run or {}).get("seed", (inv or {}).get("seed"))))
     if versions:
         doc.table(["package", "version"], [[k, v] for k, v in versions.items()])
     doc.p(f"seed: {fmt(seed)}")
+    if opts:
+        doc.p("options: " + ", ".join(f"{k} = {fmt(v)}" for k, v in opts.items()
+                                      if v is not None and v != []))
     hashes = dict((run or {}).get("input_sha256") or {})
-    if isinstance(prov.get("inputs"), dict):
-        hashes.update({k: v for k, v in prov["inputs"].items() if isinstance(v, str)})
+    hashes.update({k: v for k, v in (prov.get("input_sha256") or {}).items()
+                   if isinstance(v, str)})
     if inv:
-        for k in ("experiment", "observed"):
+        for k, name in (("experiment", "experiment"), ("observed", "trajectories")):
             h = (inv.get("inputs") or {}).get(f"{k}_sha256")
             if h:
-                hashes.setdefault(k if k != "observed" else "trajectories", h)
-    inputs = (run or {}).get("inputs") or {}
+                hashes.setdefault(name, h)
+    inputs = dict(prov.get("inputs") or {})
+    inputs.update((run or {}).get("inputs") or {})
+    inputs = {k: v for k, v in inputs.items() if v}
     if inputs or hashes:
         keys = list(dict.fromkeys(list(inputs) + list(hashes)))
         doc.table(["input", "path", "sha256"],
                   [[k, inputs.get(k, ""), hashes.get(k, "")] for k in keys])
-    if run and run.get("stages"):
-        rows = [[k, v.get("status", ""), v.get("wall_s"), (v.get("key") or "")[:16]]
-                for k, v in run["stages"].items()]
-        total = sum(v.get("wall_s") or 0 for v in run["stages"].values())
-        rows.append(["total", "", total, ""])
-        doc.table(["stage", "status", "wall time (s)", "cache key"], rows, num={2})
-    elif not run:
+    st = (run or {}).get("stages") or prov.get("stages")
+    if st:
+        rows = [[k, v.get("status", ""), v.get("wall_s"),
+                 "yes" if v.get("cached") else "", (v.get("key") or "")[:16]]
+                for k, v in st.items()]
+        total = prov.get("wall_time_s")
+        rows.append(["total", "", total if total is not None else
+                     sum(v.get("wall_s") or 0 for v in st.values()), "", ""])
+        doc.table(["stage", "status", "wall time (s)", "cached", "cache key"], rows, num={2})
+    if not run:
         doc.missing("the pipeline's run record", files.reason("run.json"))
 
 
@@ -490,25 +503,68 @@ def _optimisation(doc, files, inv) -> None:
 
 def _parameters(doc, files, result, inv) -> None:
     doc.h2("parameters", "Parameters")
-    params = (result or {}).get("parameters") or (inv or {}).get("parameters")
-    if not params:
+    base = (inv or {}).get("parameters") or \
+        ((result or {}).get("base_fit") or {}).get("parameters")
+    final = (result or {}).get("parameters") or {}
+    if not base and not final:
         doc.missing("the inversion", files.reason("invert/result.json"))
         return
+    base = base or final
+    changed = {n for n, p in final.items() if n not in base or
+               not _same(p.get("value"), base[n].get("value"))}
     rows = []
-    for n, p in params.items():
+    for n, p in base.items():
         iv = p.get("interval")
-        rows.append([n, p.get("value"), p.get("unit") or "", p.get("sigma"),
-                     p.get("factor"), "" if not iv else f"[{fmt(iv[0])}, {fmt(iv[1])}]",
-                     p.get("status"), p.get("note") or ""])
-    doc.table(["parameter", "value", "unit", "sigma", "factor (x/)", "interval",
-               "identifiability", "note"], rows, num={1, 3, 4})
-    combos = (result or {}).get("combinations") or (inv or {}).get("combinations") or []
+        row = [n, p.get("value"), p.get("unit") or "", p.get("sigma"), p.get("factor"),
+               "" if not iv else f"[{fmt(iv[0])}, {fmt(iv[1])}]", p.get("status"),
+               p.get("note") or ""]
+        if changed:
+            row.append(final.get(n, {}).get("value") if n in changed else "same")
+        rows.append(row)
+    for n in sorted(changed - set(base)):
+        p = final[n]
+        rows.append([n, "", p.get("unit") or "", p.get("sigma"), p.get("factor"), "",
+                     p.get("status"), p.get("note") or "", p.get("value")])
+    doc.table(["parameter", "best fit", "unit", "sigma", "factor (x/)", "interval",
+               "identifiability", "note"] + (["after the diagnosis"] if changed else []),
+              rows, num={1, 3, 4, 8})
+    combos = (inv or {}).get("combinations") or \
+        ((result or {}).get("base_fit") or {}).get("combinations") or []
     if combos:
         doc.table(["measured combination", "value", "1 sigma"],
                   [[c.get("label"), c.get("value"), c.get("text")] for c in combos], num={1})
+    truth = (result or {}).get("truth") or {}
+    tp = truth.get("parameters") or {}
+    if tp:
+        doc.raw("<h3>Against the truth (synthetic data)</h3>")
+        doc.table(["parameter", "truth", "best fit", "error", "after the diagnosis", "error"],
+                  [[k, v.get("truth"), v.get("base_value"), _pct(v.get("base_rel_error")),
+                    v.get("value"), _pct(v.get("rel_error"))] for k, v in tp.items()],
+                  num={1, 2, 3, 4, 5})
+        if truth.get("effects"):
+            doc.p("concealed effects: " + ", ".join(f"{k} = {fmt(v)}"
+                                                    for k, v in truth["effects"].items()))
     summ = (inv or {}).get("summary")
     if summ:
         doc.raw(f"<pre>{html.escape(summ)}</pre>")
+
+
+def _verdict(d: Mapping[str, Any]) -> str:
+    """``<b>verdict</b>: message`` without repeating the verdict the message starts with."""
+    v, m = str(d.get("verdict", "?")), str(d.get("message", ""))
+    if m.startswith(v):
+        m = m[len(v):].lstrip(" :-")
+    return f"<b>{html.escape(v)}</b>" + (f": {html.escape(m)}" if m else "")
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=0.0)
+    return a == b
+
+
+def _pct(v: Any) -> str:
+    return f"{100 * v:+.3g} %" if isinstance(v, (int, float)) and math.isfinite(v) else "-"
 
 
 def _residuals(doc, files) -> None:
@@ -533,8 +589,7 @@ def _diagnosis(doc, files, d) -> None:
     if d is None:
         doc.missing("the diagnosis", files.reason("diagnose/diagnosis.json"))
         return
-    doc.raw(f'<p class="verdict"><b>{esc(d.get("verdict", "?"))}</b>: '
-            f'{esc(d.get("message", ""))}</p>')
+    doc.raw(f'<p class="verdict">{_verdict(d)}</p>')
 
     def red(c, n):
         return c / n if isinstance(c, (int, float)) and n else None

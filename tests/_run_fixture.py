@@ -116,23 +116,28 @@ def build(out: Path) -> Path:
     np.savez_compressed(run / "fit" / "surface.npz", faces=remap[tri], frame_index=idx,
                         vertices_base=P0[None] + base["u"][idx][:, used],
                         vertices_final=P0[None] + final["u"][idx][:, used])
-    stage("fit", t0)
+    stage("export", t0)
 
     run_doc = {"format": "softscope-run/1",
                "inputs": {"experiment": str(exp_path), "left": str(left), "right": str(right),
                           "calib_left": str(data / "calib" / "left"),
                           "calib_right": str(data / "calib" / "right")},
-               "input_sha256": {"experiment": _sha(exp_path), "left": _sha(left),
-                                "right": _sha(right)},
-               "stages": stages, "seed": 0}
+               "options": {"seed": 0, "budget": 10, "mesh": list(INV_MESH), "levels": LEVELS},
+               "stages": stages}
     (run / "run.json").write_text(json.dumps(run_doc, indent=2))
-    result = {"format": "softscope-result/1", "parameters": inv["parameters"],
-              "combinations": inv["combinations"],
-              "diagnosis": {"verdict": d.verdict, "message": d.message, "found": d.found,
-                            "params_after": d.params_after},
-              "provenance": {"versions": inv["versions"], "seed": 0,
-                             "inputs": run_doc["input_sha256"],
-                             "wall_s": {k: v["wall_s"] for k, v in stages.items()}}}
+    # the pipeline's result.json: final parameters (after the diagnosis), the base fit
+    final = {k: dict(inv["parameters"].get(k, {}), value=v) for k, v in d.params_after.items()}
+    result = {"format": "softscope-result/1", "parameters": final,
+              "base_fit": {"parameters": inv["parameters"],
+                           "combinations": inv["combinations"],
+                           "reduced_chi2": inv["reduced_chi2"]},
+              "diagnosis": doc,
+              "provenance": {"softscope": "test", "inputs": run_doc["inputs"],
+                             "options": run_doc["options"],
+                             "input_sha256": {"experiment": _sha(exp_path), "left": _sha(left),
+                                              "right": _sha(right)},
+                             "stages": stages, "versions": inv["versions"],
+                             "wall_time_s": sum(v["wall_s"] for v in stages.values())}}
     (run / "result.json").write_text(json.dumps(result, indent=2, default=_default))
     return run
 

@@ -69,7 +69,7 @@ def test_complete_run(run):
     stages = json.loads((run / "run.json").read_text())["stages"]
     for k, v in stages.items():
         assert f"<td>{k}</td>" in text and fmt(v["wall_s"]) in text
-    for h in json.loads((run / "run.json").read_text())["input_sha256"].values():
+    for h in result["provenance"]["input_sha256"].values():
         assert h in text
     assert "was not run" not in text
 
@@ -107,3 +107,23 @@ def test_report_command(run, tmp_path, capsys):
     assert res["report"] == str(out) and out.stat().st_size == res["bytes"]
     assert main(["report", str(tmp_path / "missing")]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+def test_parameters_after_the_diagnosis_and_the_truth(run, tmp_path):
+    """A result.json whose diagnosis changed the parameters and added one, with a truth
+    comparison (as ``softscope demo`` writes): both columns and the truth table appear."""
+    part = tmp_path / "changed"
+    shutil.copytree(run, part)
+    res = json.loads((part / "result.json").read_text())
+    name = next(iter(res["parameters"]))
+    res["parameters"][name]["value"] *= 1.37
+    res["parameters"]["density"] = {"value": 1031.5, "unit": "kg/m^3",
+                                    "status": "fitted with the effect"}
+    res["truth"] = {"parameters": {name: {"truth": 4e5, "value": 4.1e5, "rel_error": 0.025,
+                                          "base_value": 3e5, "base_rel_error": -0.25}},
+                    "effects": {"gravity": 1.0}}
+    (part / "result.json").write_text(json.dumps(res))
+    text = write_report(part).read_text(encoding="utf-8")
+    assert "after the diagnosis</th>" in text
+    assert fmt(res["parameters"][name]["value"]) in text and "1032" in text
+    assert "+2.5 %" in text and "-25 %" in text and "gravity = 1" in text
