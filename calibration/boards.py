@@ -483,25 +483,41 @@ def detect_board(image: np.ndarray, board: BoardSpec, min_corners: int = 4,
         if found is None:
             return None
         ids, corners = found
-        spacing = _charuco_spacing(ids, corners, board)
-        # keep the window off the markers: they start (square - marker) / 2 from a corner
-        gap = spacing * (board.square_mm - board.marker_mm) / (2 * board.square_mm)
-        radius = float(np.clip(min(0.25 * spacing, gap - 1.0), 2.5, 8.0))
     else:
         pts = _detect_chessboard(gray, board)
         if pts is None:
             return None
         pts = _canonical_chessboard_order(gray, pts, board)
         ids, corners = np.arange(pts.shape[0]), pts
-        spacing = _median_spacing(corners)
-        radius = float(np.clip(0.25 * spacing, 2.5, 8.0))
     if len(ids) < min_corners:
         return None
+    return refine_detection(gray, Detection(ids=ids, corners=corners, image_size=(w, h)),
+                            board, refine)
+
+
+def refine_detection(image: np.ndarray, det: Detection, board: BoardSpec,
+                     refine: str = "saddle") -> Detection:
+    """The sub-pixel step of :func:`detect_board` on an existing detection (e.g. one made
+    with ``refine="none"``): the same window as :func:`detect_board` chooses."""
+    if refine not in REFINERS:
+        raise InputError(f"refine must be one of {', '.join(REFINERS)}, got {refine!r}")
+    if refine == "none":
+        return det
+    gray = to_gray(image)
+    ids, corners = det.ids, det.corners
+    if board.type == "charuco":
+        spacing = _charuco_spacing(ids, corners, board)
+        # keep the window off the markers: they start (square - marker) / 2 from a corner
+        gap = spacing * (board.square_mm - board.marker_mm) / (2 * board.square_mm)
+        radius = float(np.clip(min(0.25 * spacing, gap - 1.0), 2.5, 8.0))
+    else:
+        spacing = _median_spacing(corners)
+        radius = float(np.clip(0.25 * spacing, 2.5, 8.0))
     if refine == "saddle":
         corners = saddle_refine(gray, corners, radius=radius, sigma=max(0.8, 0.3 * radius))
-    elif refine == "subpix":
+    else:
         corners = refine_corners(gray, corners, half_window=max(2, int(round(radius))))
-    return Detection(ids=ids, corners=corners, image_size=(w, h))
+    return Detection(ids=ids, corners=corners, image_size=det.image_size)
 
 
 def _charuco_spacing(ids: np.ndarray, corners: np.ndarray, board: BoardSpec) -> float:

@@ -11,9 +11,9 @@ from calibration.boards import BoardSpec, Detection, detect_board
 from data_synth.calib_frames import render_calibration_sequence
 from softscope.errors import InputError
 try:
-    from tests._calib_helpers import BOARD, small_rig, small_sequence
+    from tests._calib_helpers import BOARD, SUPERSAMPLE, small_rig, small_sequence
 except ImportError:  # pytest run without the repo root on sys.path
-    from _calib_helpers import BOARD, small_rig, small_sequence
+    from _calib_helpers import BOARD, SUPERSAMPLE, small_rig, small_sequence
 
 
 def test_board_file_round_trip(tmp_path):
@@ -95,7 +95,8 @@ def test_chessboard_detection_order_is_canonical():
     R2 = R @ flip
     t2 = t + R @ c - R2 @ c   # half turn about the board centre
     for RR, tt in ((R, t), (R2, t2)):
-        seq = render_calibration_sequence([left], chess, poses=[(RR, tt)], noise_sigma=1.0)
+        seq = render_calibration_sequence([left], chess, poses=[(RR, tt)], noise_sigma=1.0,
+                                          supersample=SUPERSAMPLE)
         d = detect_board(seq.images[0][0], chess)
         assert d is not None and len(d) == chess.n_corners
         err = np.linalg.norm(d.corners - seq.corners_image(0)[0][d.ids], axis=1)

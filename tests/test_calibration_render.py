@@ -11,9 +11,9 @@ from calibration.boards import BoardSpec, saddle_refine
 from data_synth.calib_frames import render_board_view, render_calibration_sequence, \
     sample_board_poses
 try:
-    from tests._calib_helpers import BOARD, small_rig
+    from tests._calib_helpers import BOARD, SUPERSAMPLE, small_rig
 except ImportError:  # pytest run without the repo root on sys.path
-    from _calib_helpers import BOARD, small_rig
+    from _calib_helpers import BOARD, SUPERSAMPLE, small_rig
 
 
 def test_rendered_corners_match_projection_with_distortion():
@@ -29,7 +29,8 @@ def test_rendered_corners_match_projection_with_distortion():
     errs = []
     for cam in (left,):
         for R, t in poses:
-            img = render_board_view(cam, BOARD, R, t, noise_sigma=0.0, blur_sigma=0.0)
+            img = render_board_view(cam, BOARD, R, t, noise_sigma=0.0, blur_sigma=0.0,
+                                    supersample=SUPERSAMPLE)
             truth = cam.project(BOARD.object_points() @ R.T + t)
             start = truth + np.random.default_rng(0).uniform(-0.5, 0.5, truth.shape)
             found = saddle_refine(img, start, radius=4.0, sigma=1.0)
@@ -41,9 +42,12 @@ def test_rendered_corners_match_projection_with_distortion():
 
 def test_same_seed_same_bytes_and_seed_matters():
     cams = list(small_rig())
-    a = render_calibration_sequence(cams, BOARD, n_views=2, seed=7, noise_sigma=3.0)
-    b = render_calibration_sequence(cams, BOARD, n_views=2, seed=7, noise_sigma=3.0)
-    c = render_calibration_sequence(cams, BOARD, n_views=2, seed=8, noise_sigma=3.0)
+    a = render_calibration_sequence(cams, BOARD, n_views=2, seed=7, noise_sigma=3.0,
+                                    supersample=SUPERSAMPLE)
+    b = render_calibration_sequence(cams, BOARD, n_views=2, seed=7, noise_sigma=3.0,
+                                    supersample=SUPERSAMPLE)
+    c = render_calibration_sequence(cams, BOARD, n_views=2, seed=8, noise_sigma=3.0,
+                                    supersample=SUPERSAMPLE)
     for k in range(2):
         for v in range(2):
             assert a.images[k][v].dtype == np.uint8 and a.images[k][v].shape == (400, 640)
@@ -70,7 +74,7 @@ def test_poses_vary_and_stay_in_view():
 
 def test_write_layout(tmp_path):
     cams = list(small_rig())
-    seq = render_calibration_sequence(cams, BOARD, n_views=2, seed=0)
+    seq = render_calibration_sequence(cams, BOARD, n_views=2, seed=0, supersample=SUPERSAMPLE)
     out = seq.write(tmp_path / "calib")
     assert sorted(p.name for p in (out / "left").iterdir()) == ["0000.png", "0001.png"]
     assert sorted(p.name for p in (out / "right").iterdir()) == ["0000.png", "0001.png"]
@@ -86,7 +90,8 @@ def test_write_layout(tmp_path):
 def test_chessboard_render_and_bad_inputs():
     cams = list(small_rig())
     chess = BoardSpec.chessboard(7, 5, 20.0)
-    seq = render_calibration_sequence(cams, chess, n_views=1, seed=0, noise_sigma=0)
+    seq = render_calibration_sequence(cams, chess, n_views=1, seed=0, noise_sigma=0,
+                                      supersample=SUPERSAMPLE)
     assert seq.images[0][0].min() < 60 and seq.images[0][0].max() > 200
     from softscope.errors import InputError
 

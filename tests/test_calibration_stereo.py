@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calibration.boards import Detection, detect_board
+from calibration.boards import Detection, detect_board, refine_detection
 from calibration.calibrate import (calibrate_mono, calibrate_stereo, calibrate_stereo_opencv,
                                    robust_outliers)
 from softscope.errors import InputError
@@ -30,8 +30,10 @@ def _errors(calib, seq):
 @pytest.fixture(scope="module")
 def full():
     seq = full_sequence()
-    ours = [[detect_board(im, BOARD) for im in seq.images[c]] for c in range(2)]
+    # the board is found once per image; "ours" adds the saddle step to those corners
     plain = [[detect_board(im, BOARD, refine="none") for im in seq.images[c]] for c in range(2)]
+    ours = [[None if d is None else refine_detection(im, d, BOARD)
+             for im, d in zip(seq.images[c], plain[c])] for c in range(2)]
     return seq, ours, plain
 
 
