@@ -22,7 +22,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from softscope.viz.record import RunFiles, diagnosis_markdown  # noqa: F401  (re-export)
+from softscope.viz.record import RunFiles
 
 REPORT = "report.html"
 
@@ -282,9 +282,16 @@ class _Doc:
     def raw(self, s: str) -> None:
         self.parts.append(s)
 
-    def missing(self, what: str, why: str) -> None:
-        self.parts.append(f'<p class="missing">{html.escape(what)} was not run '
-                          f'(or its output is missing): {html.escape(why)}</p>')
+    def missing(self, what: str, why: str, status: str = "") -> None:
+        """A section whose stage did not run, was skipped or failed (``status`` from
+        run.json), or whose output file is missing/unreadable (``why``)."""
+        if status.startswith("skipped"):
+            head = f"{what} was skipped in this run"
+        elif status:
+            head = f"{what} did not finish ({status})"
+        else:
+            head = f"{what} was not run (or its output is missing)"
+        self.parts.append(f'<p class="missing">{html.escape(head)}: {html.escape(why)}</p>')
 
     def fig(self, fig, alt: str) -> None:
         if fig is None:
@@ -418,7 +425,8 @@ def _calibration(doc, files) -> None:
     doc.h2("calibration", "Calibration")
     calib = files.json("calibrate/calib.json")
     if calib is None:
-        doc.missing("calibration", files.reason("calibrate/calib.json"))
+        doc.missing("calibration", files.reason("calibrate/calib.json"),
+                    files.stage_status("calibrate"))
         return
     rep = calib.get("report") or {}
     if not rep:
@@ -444,7 +452,8 @@ def _tracking(doc, files) -> None:
     doc.h2("tracking", "Tracking")
     tr = files.npz("track/trajectories.npz")
     if tr is None:
-        doc.missing("tracking", files.reason("track/trajectories.npz"))
+        doc.missing("tracking", files.reason("track/trajectories.npz"),
+                    files.stage_status("track"))
         return
     s = files.json("track/tracking_summary.json") \
         if files.path("track/tracking_summary.json").exists() else None
@@ -467,7 +476,7 @@ def _fit(doc, files) -> None:
     doc.h2("fit", "Observed vs simulated trajectories")
     fit = files.npz("fit/fit.npz")
     if fit is None:
-        doc.missing("the fit", files.reason("fit/fit.npz"))
+        doc.missing("the fit", files.reason("fit/fit.npz"), files.stage_status("export"))
         return
     same = "simulated_final" in fit and "simulated_base" in fit and \
         np.allclose(fit["simulated_final"], fit["simulated_base"], equal_nan=True)
@@ -481,7 +490,8 @@ def _optimisation(doc, files, inv) -> None:
     doc.h2("optimisation", "Bayesian optimisation")
     trials = files.journal()
     if trials is None:
-        doc.missing("the inversion", files.reason("invert/journal.sqlite"))
+        doc.missing("the inversion", files.reason("invert/journal.sqlite"),
+                    files.stage_status("invert"))
         return
     by = {}
     for t in trials:
@@ -507,7 +517,8 @@ def _parameters(doc, files, result, inv) -> None:
         ((result or {}).get("base_fit") or {}).get("parameters")
     final = (result or {}).get("parameters") or {}
     if not base and not final:
-        doc.missing("the inversion", files.reason("invert/result.json"))
+        doc.missing("the inversion", files.reason("invert/result.json"),
+                    files.stage_status("invert"))
         return
     base = base or final
     changed = {n for n, p in final.items() if n not in base or
@@ -571,7 +582,7 @@ def _residuals(doc, files) -> None:
     doc.h2("residuals", "Residual maps before and after the diagnosis")
     fit = files.npz("fit/fit.npz")
     if fit is None:
-        doc.missing("the fit", files.reason("fit/fit.npz"))
+        doc.missing("the fit", files.reason("fit/fit.npz"), files.stage_status("export"))
         return
     norms = residual_norms(fit)
     rows = []
@@ -580,6 +591,9 @@ def _residuals(doc, files) -> None:
         rows.append([k, float(np.sqrt(np.mean(v ** 2))) if v.size else None,
                      float(v.max()) if v.size else None])
     doc.table(["", "RMS of |r|/sigma", "max"], rows, num={1, 2})
+    if "simulated_final" in fit and "simulated_base" in fit and \
+            np.allclose(fit["simulated_final"], fit["simulated_base"], equal_nan=True):
+        doc.p("the diagnosis added no effect (or did not run): both maps show the same fit")
     doc.fig(fig_residual_maps(norms, [str(s) for s in fit["pin_names"]]),
             "normalised residuals, pin x frame")
 
@@ -587,7 +601,8 @@ def _residuals(doc, files) -> None:
 def _diagnosis(doc, files, d) -> None:
     doc.h2("diagnosis", "Diagnosis of missing physics")
     if d is None:
-        doc.missing("the diagnosis", files.reason("diagnose/diagnosis.json"))
+        doc.missing("the diagnosis", files.reason("diagnose/diagnosis.json"),
+                    files.stage_status("diagnose"))
         return
     doc.raw(f'<p class="verdict">{_verdict(d)}</p>')
 

@@ -28,6 +28,10 @@ from softscope.viz import paths
 #: stage names in the order they are logged
 STAGES = ("calibration", "video", "tracking", "fit", "surface", "optimisation", "residuals",
           "diagnosis")
+#: the pipeline stage (run.json) that writes what each logged stage reads
+STAGE_OF = {"calibration": "calibrate", "video": "track", "tracking": "track",
+            "fit": "export", "surface": "export", "optimisation": "invert",
+            "residuals": "export", "diagnosis": "diagnose"}
 
 
 @dataclass(frozen=True)
@@ -130,7 +134,19 @@ class RunFiles:
     # ------------------------------------------------------------------ pieces
     @property
     def run(self) -> dict[str, Any]:
-        return self.json("run.json") or {}
+        if not self.path("run.json").exists():
+            return {}
+        r = self.json("run.json")
+        return r if isinstance(r, dict) else {}
+
+    def stage_status(self, stage: str) -> str:
+        """``skipped`` / ``failed: why`` / ``interrupted`` / ``running`` from run.json
+        ('' when done, unknown or there is no run.json)."""
+        rec = (self.run.get("stages") or {}).get(stage) or {}
+        st = str(rec.get("status") or "")
+        if st in ("", "done"):
+            return ""
+        return f"{st}: {rec['error']}" if rec.get("error") else st
 
     def cameras(self) -> list[Any] | None:
         calib = self.json("calibrate/calib.json")
@@ -256,7 +272,9 @@ def log_run(run_dir: str | Path, recording: Any | None = None, *,
         say(f"logging {name}")
         why = fn()
         if why:
-            out.skipped[name] = why
+            st = files.stage_status(STAGE_OF[name])
+            out.skipped[name] = f"{why} (run.json: stage {STAGE_OF[name]} {st})" if st \
+                else why
         else:
             out.stages.append(name)
     ctx.run_summary()
@@ -608,7 +626,10 @@ class _Context:
             rp = np.transpose(r, (1, 0, 2))              # (P, F, 3)
             rec.log(paths.residual_map(kind),
                     rr.Tensor(rp, dim_names=["pin", "frame", "axis"]), static=True)
-            with np.errstate(invalid="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():   # a pin never seen: NaN, on purpose
+                warnings.simplefilter("ignore", RuntimeWarning)
                 norm = np.sqrt(np.nanmean(rp ** 2, axis=2))
             rec.log(paths.residual_norm_map(kind),
                     rr.Tensor(norm, dim_names=["pin", "frame"]), static=True)
