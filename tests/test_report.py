@@ -81,6 +81,10 @@ def test_missing_stages_and_a_corrupt_file(run, tmp_path):
         shutil.rmtree(part / d)
     (part / "result.json").unlink()
     (part / "fit" / "fit.npz").write_bytes(b"\x00garbage")
+    man = json.loads((part / "run.json").read_text())
+    man["stages"]["diagnose"] = {"status": "skipped"}
+    man["stages"]["invert"] = {"status": "failed", "error": "Newton did not converge"}
+    (part / "run.json").write_text(json.dumps(man))
     out = tmp_path / "elsewhere" / "r.html"
     assert write_report(part, out) == out
     text = out.read_text(encoding="utf-8")
@@ -89,7 +93,8 @@ def test_missing_stages_and_a_corrupt_file(run, tmp_path):
     assert "tracking was not run" in text
     assert "track/trajectories.npz: not found" in text
     assert "invert/journal.sqlite: not found" in text
-    assert "the diagnosis was not run" in text
+    assert "did not finish (failed: Newton did not converge)" in text
+    assert "the diagnosis was skipped in this run" in text
     assert "fit/fit.npz: unreadable" in text
     assert "could not be drawn" not in text
 

@@ -22,8 +22,6 @@ from softscope.viz import LogOptions, paths, save_run
 
 from _run_fixture import run_dir as _build_run_dir
 
-pytest.importorskip("rerun")
-
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
@@ -122,6 +120,10 @@ def test_every_stage_is_in_the_file(run, full):
     for n in params:
         assert len(frames(ents[paths.bo_parameter(n)], paths.EVALUATION)) == len(rows)
 
+    # the time timeline carries the frame times
+    t = sorted(x.total_seconds() for x in ents[paths.OBSERVED_PINS]["index"][paths.TIME])
+    np.testing.assert_allclose(t, tr["times"], atol=1e-6)
+
     # values, not only counts: observed 3D pins at a frame, a camera's position
     f = F // 2
     pos = np.array(values_at(ents[paths.OBSERVED_PINS], "Points3D:positions", paths.FRAME, f))
@@ -163,6 +165,9 @@ def test_a_partial_run_is_logged_with_notes(run, tmp_path):
     shutil.rmtree(part / "diagnose")
     (part / "fit" / "surface.npz").unlink()
     (part / "fit" / "fit.npz").write_bytes(b"not an npz")          # corrupt
+    man = json.loads((part / "run.json").read_text())
+    man["stages"]["diagnose"] = {"status": "skipped"}
+    (part / "run.json").write_text(json.dumps(man))
     path, logged = save_run(part, options=LogOptions(video=False, calibration_views=0))
     assert path == part / "run.rrd"
     assert {"calibration", "tracking"} <= set(logged.stages)
@@ -170,6 +175,7 @@ def test_a_partial_run_is_logged_with_notes(run, tmp_path):
                                    "diagnosis"}
     assert "unreadable" in logged.skipped["fit"]
     assert "not found" in logged.skipped["optimisation"]
+    assert "stage diagnose skipped" in logged.skipped["diagnosis"]
     ents = read_rrd(path)
     assert paths.OBSERVED_PINS in ents and paths.camera(logged.cameras[0]) in ents
     assert not any(p.startswith((paths.BO, paths.DIAGNOSIS, paths.SURFACE)) for p in ents)
