@@ -77,6 +77,19 @@ class InversionResult:
     evaluations_by_phase: dict[str, int] = field(default_factory=dict)
     versions: dict[str, str] = field(default_factory=versions)
 
+    def better_trial(self) -> Trial | None:
+        """An evaluated trial that fits better than the reported optimum (a flat-direction
+        scan can find one when the polish stopped short of the minimum), or None."""
+        ok = [t for t in self.trials if t.status == "ok" and t.loss is not None]
+        if not ok:
+            return None
+        t = min(ok, key=lambda t: (t.loss, t.trial_id))
+        # below the reported chi2 by more than round-off and by more than 0.1 (a tenth of
+        # the 1-sigma rise): a real miss, not numerical noise at a converged minimum
+        if t.loss < self.best_loss - max(0.1, 1e-9 * abs(self.best_loss)):
+            return t
+        return None
+
     def summary(self) -> str:
         """Human-readable report: never shows an unidentifiable parameter as measured."""
         lines = [f"best chi2 {self.best_loss:.6g} after {self.n_evaluations} simulations "
@@ -86,6 +99,15 @@ class InversionResult:
             lines.append(f"polish: {self.polish_message}")
         if self.identifiability is not None:
             lines.append(self.identifiability.summary())
+            bt = self.better_trial()
+            if bt is not None:
+                at = ", ".join(f"{k} = {v:.5g}" if isinstance(v, float) else f"{k} = {v}"
+                               for k, v in bt.params.items())
+                lines.append(f"note: not converged: a {bt.phase} simulation fits better "
+                             f"(chi2 {bt.loss:.6g}, {self.best_loss - bt.loss:.4g} lower) at "
+                             f"{at}; the values above are where the polish stopped, and the "
+                             "parameters that differ there are not pinned down (a larger "
+                             "budget, with --resume, continues)")
         else:
             lines.append("identifiability not assessed (no Jacobian at the optimum): values "
                          "below are best-fit points, not measurements")
@@ -106,6 +128,10 @@ class InversionResult:
             "evaluations_by_phase": self.evaluations_by_phase,
             "wall_time": self.wall_time, "seed": self.seed,
             "polish_message": self.polish_message, "versions": self.versions,
+            "better_trial": None if (bt := self.better_trial()) is None else
+            {"trial_id": bt.trial_id, "phase": bt.phase, "loss": bt.loss,
+             "params": {k: (v.item() if hasattr(v, "item") else v)
+                        for k, v in bt.params.items()}},
             "space": self.space.to_dict(), "summary": self.summary(),
         }
         if trials:

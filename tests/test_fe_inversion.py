@@ -353,3 +353,32 @@ def test_case4_on_the_papers_mesh_with_the_edge_on_a_node_plane():
     assert rel(b["C"] - b["W"], 30.0) < 2e-3
     assert res.status["C"] == res.status["W"] == "not identifiable"
     assert "C - W = 30" in res.summary()
+
+
+def test_a_scan_point_that_fits_better_is_reported_as_not_converged():
+    """When a flat-direction scan finds a lower chi2 than where the polish stopped (as on the
+    experiment beam's six-parameter case), the summary says so instead of presenting the
+    polished point as the optimum."""
+    from inversion.identifiability import analyze
+    from inversion.result import InversionResult
+    from inversion.trials import Trial
+
+    sp = Space(MODULI)
+    z = np.array([3.0, 6.0])
+    rep = analyze(sp, z, np.eye(2) * 100.0, np.array([3.0, 4.0]), [0, 1])
+    polished = Trial(0, 0, "polish", {"E_b": 1e3, "E_a": 1e6}, (3.0, 6.0), status="ok",
+                     loss=25.0)
+    scan = Trial(1, 1, "scan", {"E_b": 1e3, "E_a": 2e6}, (3.0, 6.3), status="ok", loss=20.0)
+    close = Trial(2, 2, "scan", {"E_b": 1e3, "E_a": 1.1e6}, (3.0, 6.04), status="ok",
+                  loss=24.95)
+    kw = dict(space=sp, best_params=dict(polished.params), best_loss=25.0, best_trial_id=0,
+              sigma={"E_b": 1.0, "E_a": 1.0}, status={"E_b": "identified", "E_a": "identified"},
+              identifiability=rep)
+    res = InversionResult(trials=(polished, scan), **kw)
+    assert res.better_trial() is scan
+    text = res.summary()
+    assert "not converged" in text and "chi2 20" in text and "E_a = 2e+06" in text
+    assert res.to_dict(trials=False)["better_trial"]["trial_id"] == 1
+    # a point a hair lower (round-off, a converged minimum's neighbourhood) is not a miss
+    res = InversionResult(trials=(polished, close), **kw)
+    assert res.better_trial() is None and "not converged" not in res.summary()

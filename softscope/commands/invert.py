@@ -76,6 +76,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="FE cells along x, y, z (default: about 2.5 mm along x)")
     p.add_argument("--levels", type=int, default=32, metavar="N",
                    help="lift levels solved, interpolated to the frames (default 32)")
+    p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
+                   help="how a cell partly inside the inclusion mixes the two moduli "
+                   "(default: the FE model's, geometric)")
     p.add_argument("--sigma-mm", type=float, metavar="MM",
                    help="position 1-sigma where the CSV's sx_mm/sy_mm/sz_mm are empty")
     p.add_argument("--force-sigma-n", type=float, metavar="N",
@@ -252,7 +255,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            resume: bool = False, budget: int = 150, batch: int = 10, seed: int = 0,
            mesh: tuple[int, int, int] | None = None, levels: int = 32,
            sigma_mm: float | None = None, force_sigma_n: float | None = None,
-           timeout: float | None = None, progress: Any = None) -> dict[str, Any]:
+           timeout: float | None = None, progress: Any = None,
+           blend: str | None = None) -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
@@ -304,6 +308,10 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         raise InputError(f"--resume: no journal {journal} to resume")
     out.mkdir(parents=True, exist_ok=True)
     problem = exp.to_problem(mesh=mesh, levels=levels)
+    if blend is not None:
+        import dataclasses
+
+        problem = dataclasses.replace(problem, blend=blend)
     model = ForwardModel(problem)
     space = exp.space()
     executor: Any
@@ -346,6 +354,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                    "n_observed": obs.n_observed, "n_missing": obs.n_missing},
         "model": {"mesh": list(problem.mesh), "levels": levels,
                   "material": problem.material, "inclusion": problem.inclusion,
+                  "blend": problem.blend,
                   "defaults": dict(problem.defaults)},
         "executor": scheduler or (f"{workers} local processes" if workers > 1
                                   else "in-process"),
@@ -397,7 +406,7 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
                      budget=args.budget, batch=args.batch, seed=args.seed,
                      mesh=_mesh(args.mesh), levels=args.levels, sigma_mm=args.sigma_mm,
                      force_sigma_n=args.force_sigma_n, timeout=args.timeout,
-                     progress=on_progress)
+                     progress=on_progress, blend=args.blend)
     finally:
         bar.close()
     text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
