@@ -465,9 +465,9 @@ def run(experiment: str | Path, left: str | Path | None = None,
         key = digest("rerun", __version__, res_json, calib_json, traj, fdir / "fit.npz")
 
         def do_rerun() -> None:
-            from softscope.viz.record import log_run
+            from softscope.viz.record import save_run
 
-            log_run(out, save=rrd)
+            save_run(out, rrd)
         stage("rerun", key, [rrd], do_rerun, "logging every stage to run.rrd")
         files["rerun"] = str(rrd)
     result = _combine(exp, exp_path, out, man, stages, truth=truth,
@@ -489,14 +489,17 @@ def _export(exp: Any, exp_path: Path, traj: Path, inv_json: Path, diag_json: Pat
     """fit/fit.npz (observed, sigma, simulated before/after the diagnosis), fit/surface.npz
     (the FE outer surface at every frame) and fit/mesh_final.vtu (the fitted mesh at the
     peak lift, with the displacement)."""
-    from fem.forward import ALIASES, ForwardModel
+    from fem.forward import ALIASES, PARAMETERS, ForwardModel
     from fem.mesh import write_mesh
     from softscope.commands.invert import read_trajectories
 
     inv_doc = json.loads(inv_json.read_text())
     diag = json.loads(diag_json.read_text()) if diag_json is not None else None
     base = {ALIASES.get(k, k): float(v["value"]) for k, v in inv_doc["parameters"].items()}
-    final = {ALIASES.get(k, k): v for k, v in _final_params(inv_doc, diag).items()}
+    # the diagnosis may carry nuisance parameters of its own (a model-error scale ...):
+    # the FE model takes only its own
+    final = {ALIASES.get(k, k): v for k, v in _final_params(inv_doc, diag).items()
+             if ALIASES.get(k, k) in PARAMETERS}
     problem = exp.to_problem(mesh=tuple(mesh) if mesh else None, levels=levels)
     model = ForwardModel(problem)
     src = diag_json.parent / "fit.npz" if diag_json is not None else None
@@ -564,8 +567,8 @@ def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
     dia = read(out / "diagnose" / "diagnosis.json")
     doc: dict[str, Any] = {"format": "softscope-result/1", "experiment": str(exp_path)}
     rep = cal.get("report", {}) if isinstance(cal, dict) else {}
-    doc["calibration"] = {k: rep.get(k) for k in ("rms_left", "rms_right", "stereo_rms",
-                                                  "baseline_mm", "rejected", "n_views")
+    doc["calibration"] = {k: rep.get(k) for k in ("rms_px", "stereo_rms_px", "baseline_mm",
+                                                  "rejected", "views_used", "model")
                           if k in rep}
     doc["tracking"] = trk
     params: dict[str, Any] = {}
@@ -642,41 +645,57 @@ def _fmt_value(v: Mapping[str, Any]) -> str:
 
 
 def _summary(doc: Mapping[str, Any]) -> str:
+    """The text answer: stages in one line each, then the parameters side by side (base
+    fit, after the diagnosis, truth when known)."""
     lines = []
+    cal = doc.get("calibration") or {}
+    if cal.get("stereo_rms_px") is not None:
+        rej = cal.get("rejected") or []
+        lines.append(f"calibration: stereo RMS {cal['stereo_rms_px']:.3f} px from "
+                     f"{cal.get('views_used')} views ({len(rej)} rejected), baseline "
+                     f"{cal.get('baseline_mm', float('nan')):.2f} mm")
     trk = doc.get("tracking") or {}
     if trk:
         lines.append(f"tracking: {trk.get('pin_frames_3d')} of {trk.get('pin_frames_total')} "
-                     f"pin-frames in 3D; frame: {trk.get('frame_defined_by', '?')}")
-    cal = doc.get("calibration") or {}
-    if cal.get("stereo_rms") is not None:
-        lines.append(f"calibration: stereo RMS {cal['stereo_rms']:.3f} px, baseline "
-                     f"{cal.get('baseline_mm', float('nan')):.2f} mm")
-    base = (doc.get("base_fit") or {})
+                     f"pin-frames in 3D, registration residual "
+                     f"{trk.get('registration_residual_mm', float('nan')):.3f} mm")
+    base = doc.get("base_fit") or {}
+    dia = doc.get("diagnosis") or {}
+    truth = (doc.get("truth") or {}).get("parameters", {})
     if base:
         rc = base.get("reduced_chi2")
-        lines.append(f"base fit ({base.get('evaluations')} simulations"
-                     + (f", reduced chi2 {rc:.3g}" if rc is not None else "") + "):")
-        for k, v in base["parameters"].items():
-            lines.append(f"  {k} = {_fmt_value(v)}")
-        for c in base.get("combinations") or []:
-            if isinstance(c, dict) and c.get("text"):
-                lines.append(f"  {c['text']}")
-    dia = doc.get("diagnosis")
+        lines.append(f"inversion: {base.get('evaluations')} simulations"
+                     + (f", reduced chi2 {rc:.3g}" if rc is not None else ""))
     if dia:
         lines.append("diagnosis: " + str(dia.get("message", dia.get("verdict", ""))))
-        if dia.get("final_parameters"):
-            lines.append("after the diagnosis:")
-            for k, v in dia["final_parameters"].items():
-                lines.append(f"  {k} = {_fmt_value(v if isinstance(v, dict) else {'value': v})}")
+    names = list(doc.get("parameters", {}))
+    if names:
+        head = f"  {'parameter':<12} {'base fit':>24}"
+        if dia:
+            head += f" {'after diagnosis':>24}"
+        if truth:
+            head += f" {'truth':>11} {'error base -> final':>20}"
+        lines.append(head)
+        bp = base.get("parameters", {})
+        for k in names:
+            row = f"  {k:<12} {_fmt_value(bp[k]) if k in bp else '-':>24}"
+            if dia:
+                row += f" {_fmt_value(doc['parameters'][k]):>24}"
+            if truth:
+                c = truth.get(k)
+                if c:
+                    e0 = (f"{c['base_rel_error'] * 100:+.1f} %" if "base_rel_error" in c
+                          else "-")
+                    row += f" {c['truth']:>11.4g} {e0 + ' -> ' + format(c['rel_error'] * 100, '+.1f') + ' %':>20}"
+            lines.append(row)
+        for c in base.get("combinations") or []:
+            if isinstance(c, dict) and c.get("text"):
+                lines.append(f"  measured: {c['text']}")
     tr = doc.get("truth")
     if tr:
-        lines.append("against the truth (data_synth; effects "
-                     f"{tr.get('effects') or 'none'}):")
-        for k, c in tr["parameters"].items():
-            b = (f"base {c['base_rel_error'] * 100:+.2f} %, " if "base_rel_error" in c
-                 else "")
-            lines.append(f"  {k}: truth {c['truth']:.4g}, {b}final "
-                         f"{c['rel_error'] * 100:+.2f} %")
+        eff = tr.get("effects") or {}
+        lines.append("concealed in the recording (data_synth truth): "
+                     + (", ".join(f"{k} = {v:g}" for k, v in eff.items()) or "nothing"))
     return "\n".join(lines)
 
 

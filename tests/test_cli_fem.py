@@ -26,8 +26,8 @@ def test_user_mistakes_exit_2_with_one_line(capsys):
     assert len(err) == 1 and "unknown forward-model parameter 'Eb'" in err[0]
     assert main(["solve", "--mesh", "3,x,2"]) == 2
     assert "NX,NY,NZ" in capsys.readouterr().err
-    assert main(["demo", "--levels", "0"]) == 2
-    assert "--levels" in capsys.readouterr().err
+    assert main(["demo", "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err
 
 
 def test_list_params_json(capsys):

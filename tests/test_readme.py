@@ -1,5 +1,5 @@
-"""The README's Python quickstart runs and prints what it promises; the demo's numbers are
-the peer's (FElupe) on the paper beam."""
+"""The README's set-up commands and Python quickstart run and print what they promise; the
+paper beam's key points are the peer's (FElupe)."""
 
 from __future__ import annotations
 
@@ -32,13 +32,18 @@ def test_python_quickstart_runs(capsys):
     assert "[" in capsys.readouterr().out
 
 
-def test_demo_main_reports_the_paper_beam():
-    from softscope.commands.demo import main
+def test_paper_beam_keypoints_are_the_peers():
+    """The paper beam (what the old demo printed): FElupe's key points at full lift."""
+    from fem.forward import ForwardModel, paper_beam_problem
 
-    res = main(levels=10)
-    homog = np.array(res["cases"]["homogeneous"]["uz_full_lift_mm"])
-    box = np.array(res["cases"]["stiff box"]["uz_full_lift_mm"])
-    np.testing.assert_allclose(homog, [4.962, 11.412, 17.894, 24.360], atol=2e-3)
-    np.testing.assert_allclose(box, [8.943, 19.156, 29.445, 29.850], atol=2e-3)
-    assert res["cases"]["stiff box"]["x10_moduli_max_change_mm"] < 1e-8
-    assert abs(res["cases"]["stiff box"]["x10_moduli_force_ratio"] - 10) < 1e-6
+    X = np.array([[10.0, 0, 3], [20.0, 0, 3], [30.0, 0, 3], [40.0, 0, 3]])
+    uz = {}
+    for name, E_a in (("homogeneous", None), ("stiff box", 1e6)):
+        fm = ForwardModel(paper_beam_problem(n_levels=10, E_a=E_a, keypoints=X))
+        pred = fm({"E_b": 1e3})
+        uz[name] = pred["pins"][-1, :, 2] - X[:, 2]
+        scaled = fm({"E_b": 1e4, **({"E_a": 1e7} if E_a else {})})
+        assert np.abs(scaled["pins"] - pred["pins"]).max() < 1e-8
+        assert abs(scaled["force"][-1] / pred["force"][-1] - 10) < 1e-6
+    np.testing.assert_allclose(uz["homogeneous"], [4.962, 11.412, 17.894, 24.360], atol=2e-3)
+    np.testing.assert_allclose(uz["stiff box"], [8.943, 19.156, 29.445, 29.850], atol=2e-3)
