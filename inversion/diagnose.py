@@ -56,12 +56,19 @@ class Candidate:
 
     ``one_sided``: the null sits on a bound (density >= 0, slip >= 0 ...) and only one
     direction is physical; the score test is then one-sided.
+
+    Adding a candidate is one instance here (or in the caller's list): the simulate function
+    given to :func:`diagnose` must understand its parameters and reduce to the base model
+    at their null values.
     """
 
     name: str
     parameters: tuple[EffectParameter, ...]
     explanation: str
     one_sided: bool = False
+    #: an input the candidate needs (e.g. ``"calibration"``); the caller drops the candidate
+    #: with a note when it is absent
+    requires: str | None = None
 
     @property
     def dim(self) -> int:
@@ -84,11 +91,15 @@ LIBRARY: tuple[Candidate, ...] = (
     Candidate("actuator_error", (EffectParameter("lift_scale", 1.0, 0.7, 1.3, 0.01, ""),
                                  EffectParameter("lift_offset", 0.0, -3.0, 3.0, 0.05, "mm")),
               "the actuator's real motion differs from the reported one (scale, offset)"),
-    Candidate("camera_time_offset", (EffectParameter("time_offset", 0.0, -0.2, 0.2, 0.005,
+    Candidate("camera_time_offset", (EffectParameter("camera_dt", 0.0, -0.1, 0.1, 0.002,
                                                      "s"),),
-              "the recording is shifted in time against the reported load history"),
+              "the right camera's frames are taken later than the left's (unsynchronised "
+              "cameras: the triangulated pins mix two instants)", requires="calibration"),
     Candidate("membrane_offset", (EffectParameter("membrane_dz", 0.0, 0.0, 2.0, 0.05, "mm"),),
               "the stiff membrane sits above the bottom face (material flowed under it)", True),
+    Candidate("pin_offset", (EffectParameter("pin_height", 0.0, -3.0, 3.0, 0.05, "mm"),),
+              "the tracked pin centres sit above the surface along its normal (pin heads "
+              "on stems, thick markers)"),
 )
 
 
@@ -226,8 +237,8 @@ class Diagnosis:
     dof_before: int
     chi2_after: float
     dof_after: int
-    sigma_reported: float | None
-    sigma_estimated: float | None
+    sigma_reported: Any
+    sigma_estimated: Any
     location: dict[str, Any]
     ranking: list[dict[str, Any]]
     found: list[dict[str, Any]]
@@ -238,7 +249,7 @@ class Diagnosis:
     tests: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+        return {k: v for k, v in self.__dict__.items() if k != "arrays"}
 
     def summary(self) -> str:
         lines = [self.message,
@@ -257,27 +268,220 @@ class Diagnosis:
 
 
 def _jacobian(ev: _Evaluator, base: dict[str, float], names: Sequence[str],
-              steps: Sequence[float], r0: np.ndarray, transform) -> np.ndarray:
+              steps: Sequence[float], r0: np.ndarray, transform,
+              extra: Sequence[Mapping[str, float]] = ()) -> tuple[np.ndarray, list]:
+    """Forward-difference Jacobian of the residuals; ``extra`` points ride in the same batch
+    (their residuals are returned as the second value)."""
     pts = []
     for n, h in zip(names, steps):
         p = dict(base)
         p[n] = transform(n, p[n], h)
         pts.append(p)
-    res = ev.batch(pts)
+    res = ev.batch(pts + list(extra))
     J = np.empty((r0.size, len(names)))
     for k, (rk, h) in enumerate(zip(res, steps)):
         if rk is None:
             raise ComputationError(f"the sensitivity to {names[k]} could not be computed "
                                    f"(the simulation failed: {ev.last_error})")
         J[:, k] = (rk - r0) / h
-    return J
+    return J, res[len(pts):]
+
+
+class _Coords:
+    """Search coordinates of a parameter set: the base parameters in their space's search
+    coordinates (log10 for log parameters), effect parameters plain."""
+
+    def __init__(self, space: Space, names: Sequence[str], cands: Sequence[Candidate]):
+        self.space = space
+        self.names = list(names)
+        self.base = [n for n in names if n in space.names]
+        eff = {q.name: q for c in tuple(LIBRARY) + tuple(cands) for q in c.parameters}
+        lo, hi, st = [], [], []
+        for n in self.names:
+            if n in space.names:
+                b = space[n].bounds
+                lo.append(b[0])
+                hi.append(b[1])
+                st.append(1e-4 * (b[1] - b[0]))
+            else:
+                q = eff[n]
+                lo.append(min(q.lower, q.upper))
+                hi.append(max(q.lower, q.upper))
+                st.append(q.step)
+        self.lo, self.hi, self.steps = map(np.asarray, (lo, hi, st))
+
+    def to_x(self, params: Mapping[str, float]) -> np.ndarray:
+        return np.array([self.space[n].to_search(params[n]) if n in self.base
+                         else float(params[n]) for n in self.names])
+
+    def to_params(self, x: np.ndarray, current: Mapping[str, float]) -> dict[str, float]:
+        d = dict(current)
+        for n, v in zip(self.names, x):
+            d[n] = float(self.space[n].from_search(v)) if n in self.base else float(v)
+        return d
+
+    def fd_steps(self, x: np.ndarray) -> np.ndarray:
+        """Signed steps that stay inside the bounds (steps given negative stay negative)."""
+        h = np.where(x + self.steps <= self.hi, self.steps, -np.abs(self.steps))
+        return np.where(x + h >= self.lo, h, np.abs(self.steps))
+
+
+def _lsq_step(J: np.ndarray, r: np.ndarray, rcond: float = 1e-3) -> np.ndarray:
+    """The Gauss-Newton step -J^+ r with the columns normalised and directions whose
+    singular value is below ``rcond`` times the largest left out (the moduli's common scale
+    without a force, for one: a flat direction must not be walked to the bounds)."""
+    n = np.linalg.norm(J, axis=0)
+    n = np.where(n > 0, n, 1.0)
+    return np.linalg.lstsq(J / n, -r, rcond=rcond)[0] / n
+
+
+def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: np.ndarray,
+                  J: np.ndarray, scale: np.ndarray, max_iter: int, start_step=None,
+                  say: Callable[[str], None] = lambda m: None, cheap: Sequence[str] = ()):
+    """Bounded Gauss-Newton on the scaled residuals from a known Jacobian ``J`` (columns in
+    ``co.names`` order).
+
+    Each iteration evaluates the full and the half step in one parallel batch. Columns of
+    ``cheap`` parameters (no new simulation: they act on a simulation already made) are
+    recomputed by finite differences at every accepted point; the others are updated by
+    Broyden's rank-one formula, and recomputed once at the end (so the returned Jacobian
+    is exact). Returns (params, r, J, chi2, iterations)."""
+    x = co.to_x(current)
+    params = dict(current)
+    chi2 = float(r @ r)
+    J = J.copy()
+    ci = [k for k, n in enumerate(co.names) if n in cheap]
+    ei = [k for k, n in enumerate(co.names) if n not in cheap]
+    radius = 0.25
+    it = 0
+    fails = 0
+
+    def fd_points(x1, p1, idx):
+        h = co.fd_steps(x1)
+        pts = []
+        for k in idx:
+            xk = x1.copy()
+            xk[k] += h[k]
+            pts.append(co.to_params(xk, p1))
+        return pts, h
+
+    while it < max_iter:
+        it += 1
+        if it == 1 and start_step is not None:
+            step = np.asarray(start_step, float)
+        else:
+            step = _lsq_step(J, r)
+        worst = np.max(np.abs(step) / (radius * (co.hi - co.lo)))
+        if worst > 1:
+            step = step / worst
+        trial = []
+        for f in (1.0, 0.5):
+            x1 = np.clip(x + f * step, co.lo, co.hi)
+            trial.append((x1, co.to_params(x1, params)))
+        pts = [p for _, p in trial]
+        cheap_pts = []
+        for x1, p1 in trial:
+            cp, h = fd_points(x1, p1, ci)
+            cheap_pts.append((cp, h))
+            pts += cp
+        res = ev.batch(pts)
+        best = None
+        for j, (x1, p1) in enumerate(trial):
+            if res[j] is None:
+                say(f"  step {it}: the simulation failed ({ev.last_error})")
+                continue
+            r1 = res[j] * scale
+            c1 = float(r1 @ r1)
+            if best is None or c1 < best[2]:
+                best = (j, r1, c1)
+        if best is None or best[2] >= chi2:
+            fails += 1
+            radius *= 0.25
+            say(f"  step {it}: no decrease (chi2 {chi2:.6g}" +
+                (f" -> {best[2]:.6g})" if best else ")"))
+            if fails >= 2:
+                break
+            continue
+        j, r1, c1 = best
+        x1, p1 = trial[j]
+        s_ = x1 - x
+        Jn = J.copy()
+        off = len(trial) + j * len(ci)
+        h = cheap_pts[j][1]
+        for m_, k in enumerate(ci):
+            rk = res[off + m_]
+            Jn[:, k] = 0.0 if rk is None else (rk * scale - r1) / h[k]
+        if ei:
+            se = s_[ei]
+            if se @ se > 0:
+                yv = r1 - r - Jn[:, ci] @ s_[ci] if ci else r1 - r
+                Je = J[:, ei]
+                Jn[:, ei] = Je + np.outer(yv - Je @ se, se) / (se @ se)
+        gain = chi2 - c1
+        say(f"  step {it}: chi2 {chi2:.6g} -> {c1:.6g} at "
+            + ", ".join(f"{n}={p1[n]:.4g}" for n in co.names if n not in cheap
+                        or n in ("model_error_scale", "pin_height", "camera_dt")))
+        x, params, r, J, chi2 = x1, p1, r1, Jn, c1
+        if j == 0:
+            radius = min(1.0, radius * 2)
+        if gain < 1e-3 * chi2 + 0.05:
+            break
+    if ei and it > 0:
+        pts, h = fd_points(x, params, ei)
+        res = ev.batch(pts)
+        for m_, k in enumerate(ei):
+            if res[m_] is not None:
+                J[:, k] = (res[m_] * scale - r) / h[k]
+    return params, r, J, chi2, it
+
+
+def _noise_scale(r0: np.ndarray, observations: Observations, pins_block: str,
+                 model_sigma: np.ndarray | None, systematic: float = 0.0):
+    """Per-axis noise check and the weights that put the residuals in units of the
+    effective sigma: sqrt((k_a sigma)^2 + model_sigma^2), k_a = max(1, the noise per axis
+    estimated from the residuals' second differences in time in units of sigma)."""
+    scale = np.ones(r0.size)
+    info: dict[str, Any] = {"reported_mm": None, "estimated_mm": None, "factor": None}
+    if pins_block not in observations.names:
+        return scale, info
+    b = observations.blocks[observations.names.index(pins_block)]
+    off = observations.offsets[observations.names.index(pins_block)]
+    full = np.full(observations.size, np.nan)
+    full[observations.observed] = r0
+    Rn = observations.split(full)[pins_block]              # (T, P, 3) in units of sigma
+    sig = np.broadcast_to(np.asarray(b.sigma, float), Rn.shape)
+    k = np.ones(3)
+    rep, est = {}, {}
+    for a, ax in enumerate("xyz"):
+        ka = estimate_noise(Rn[..., a])
+        med = float(np.nanmedian(np.where(np.isfinite(Rn[..., a]), sig[..., a], np.nan)))
+        rep[ax] = med
+        est[ax] = float(ka * med) if np.isfinite(ka) else None
+        if np.isfinite(ka) and ka > 1.0:
+            k[a] = ka
+    eff2 = (sig * k[None, None, :]) ** 2 + (systematic * sig) ** 2
+    if model_sigma is not None:
+        eff2 = eff2 + np.broadcast_to(np.asarray(model_sigma, float), Rn.shape) ** 2
+    w = np.ones(observations.size)
+    w[off:off + Rn.size] = (sig / np.sqrt(eff2)).ravel()
+    scale = w[observations.observed]
+    info = {"reported_mm": rep, "estimated_mm": est,
+            "factor": {ax: float(k[a]) for a, ax in enumerate("xyz")},
+            "systematic_fraction": float(systematic),
+            "model_sigma_rms_mm": None if model_sigma is None else
+            float(np.sqrt(np.mean(np.asarray(model_sigma, float) ** 2)))}
+    return scale, info
 
 
 def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Observations,
              space: Space, fit: Mapping[str, float], *, fixed: Mapping[str, float] | None = None,
              candidates: Sequence[Candidate] | None = None, alpha: float = 0.01,
              lift: np.ndarray | None = None, refit_top: int = 2, max_effects: int = 2,
-             executor=None, pins_block: str = "pins", max_nfev: int = 10) -> Diagnosis:
+             executor=None, pins_block: str = "pins", max_iter: int = 4,
+             polish_base: int = 0, model_sigma: np.ndarray | None = None,
+             systematic: float = 0.0, cheap: Sequence[str] | None = None,
+             refit_ratio: float = 0.25, progress: Callable[[str], None] | None = None
+             ) -> Diagnosis:
     """Diagnose the misfit of a base fit (see the module docstring).
 
     Parameters
@@ -290,58 +494,59 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
     fixed : parameters held at known values (given to every simulation).
     alpha : false-alarm rate of the detection (default 1 %).
     lift : the reported lift per frame (T,), to name the load phases.
+    polish_base : Gauss-Newton iterations on the base parameters before the detection
+        (0: take ``fit`` as the base fit).
+    model_sigma : (T, P, 3) mm, a model-error sigma added in quadrature to the pins' sigma.
+    systematic : the measurement's systematic error as a fraction of its sigma, added in
+        quadrature (errors smooth in space and time, which the structure test cannot tell
+        from physics; 0 = the sigmas are honest and the errors white).
+    cheap : parameters whose sensitivity costs no new simulation (they act on a
+        simulation already made: observation-level parameters); their Jacobian columns are
+        recomputed exactly at every refit step, the others updated by Broyden's formula.
+        None: every parameter is cheap (exact Gauss-Newton).
+    refit_ratio : a candidate after the first is refitted only if its score is at least
+        this fraction of the best score.
+    progress : called with a status line now and then.
     """
     if not 0 < alpha < 0.5:
         raise InputError(f"alpha (false-alarm rate) must be in (0, 0.5), got {alpha}")
+    say = progress or (lambda msg: None)
     cands = tuple(candidates) if candidates is not None else LIBRARY
     names = list(space.names) if hasattr(space, "names") else [p.name for p in space.parameters]
+    if cheap is None:
+        cheap = tuple(names) + tuple(q.name for c in cands for q in c.parameters)
     base = {n: float(fit[n]) for n in names}
     ev = _Evaluator(simulate, observations, fixed or {}, executor)
-
-    def to_z(n, v):
-        return space[n].to_search(v)
-
-    def from_z(n, z):
-        return space[n].from_search(z)
-
-    def shift(n, v, h):  # a step h in search coordinates for base params, plain otherwise
-        if n in names:
-            return from_z(n, to_z(n, v) + h)
-        return v + h
-
-    r0 = ev.batch([base])[0]
+    co0 = _Coords(space, names, cands)
+    say("base fit: residuals and sensitivities")
+    x0 = co0.to_x(base)
+    h0 = co0.fd_steps(x0)
+    res = ev.batch([base] + [co0.to_params(x0 + np.eye(len(names))[k] * h0[k], base)
+                             for k in range(len(names))])
+    r0 = res[0]
     if r0 is None:
-        raise ComputationError("the simulation at the base fit failed")
-    n_obs, p = r0.size, len(names)
-    # base-parameter steps in search coordinates (1e-4 of the range)
-    zsteps = []
-    for n in names:
-        lo, hi = space[n].bounds
-        zsteps.append(1e-4 * (hi - lo))
-    J = _jacobian(ev, base, names, zsteps, r0, shift)
+        raise ComputationError(f"the simulation at the base fit failed ({ev.last_error})")
+    J = np.empty((r0.size, len(names)))
+    for k, rk in enumerate(res[1:]):
+        if rk is None:
+            raise ComputationError(f"the sensitivity to {names[k]} could not be computed "
+                                   f"(the simulation failed: {ev.last_error})")
+        J[:, k] = (rk - r0) / h0[k]
 
-    # ---------------- noise and detection
-    blk = observations.split(observations.y)[pins_block] if pins_block in observations.names \
-        else None
-    sig_rep = None
-    sig_est = None
-    scale = 1.0
-    if blk is not None:
-        b = observations.blocks[observations.names.index(pins_block)]
-        sig_rep = float(np.median(b.sigma))
-        # from the residuals, so that the smooth motion (and a smooth misfit) cancels
-        full = np.full(observations.size, np.nan)
-        full[observations.observed] = r0
-        sig_est = estimate_noise(observations.split(full)[pins_block] * b.sigma)
-        if np.isfinite(sig_est) and sig_est > sig_rep:
-            scale = sig_rep / sig_est  # residuals in units of the larger sigma
+    # ---------------- noise
+    scale, noise = _noise_scale(r0, observations, pins_block, model_sigma, systematic)
     r = r0 * scale
-    Js = J * scale
+    Js = J * scale[:, None]
+    if polish_base:
+        say("base fit: polishing the base parameters")
+        base, r, Js, _, _ = _gauss_newton(ev, co0, base, r, Js, scale, polish_base,
+                                          say=say, cheap=cheap)
+    blk = pins_block in observations.names
 
     def split_pins(vec):
         full = np.full(observations.size, np.nan)
         full[observations.observed] = vec
-        return observations.split(full)[pins_block] if blk is not None else None
+        return observations.split(full)[pins_block] if blk else None
 
     def detect(res, n_par):
         chi2 = float(res @ res)
@@ -349,20 +554,28 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         p_chi2 = float(stats.chi2.sf(chi2, dof))
         R = split_pins(res)
         rho, p_struct = structure_statistic(R) if R is not None else (0.0, 1.0)
-        alarm = p_chi2 < alpha / 2 or p_struct < alpha / 2
+        # structure alone raises the alarm only when the sigmas are taken as white noise;
+        # with a systematic share (smooth by nature) it must come with a chi2 excess
+        alarm = p_chi2 < alpha / 2 or (p_struct < alpha / 2 and
+                                       (systematic == 0 or chi2 > dof))
         return alarm, chi2, dof, {"p_chi2": p_chi2, "autocorrelation": rho,
                                   "p_structure": p_struct}
 
-    alarm, chi2_0, dof_0, tests0 = detect(r, p)
+    alarm, chi2_0, dof_0, tests0 = detect(r, len(names))
     R0 = split_pins(r)
     loc = locate(R0, lift) if R0 is not None else {}
+    sig_rep, sig_est = noise["reported_mm"], noise["estimated_mm"]
+    arrays = {"residual_before": r.copy(), "scale": scale}
     if not alarm:
-        return Diagnosis("adequate", alpha, chi2_0, dof_0, chi2_0, dof_0, sig_rep, sig_est, loc,
-                         [], [], base, base, ev.count,
-                         "model adequate: the residuals are consistent with noise "
-                         f"(chi2/dof {chi2_0 / dof_0:.3g}, p = {tests0['p_chi2']:.2g}; "
-                         f"lag-1 autocorrelation {tests0['autocorrelation']:.3f}, "
-                         f"p = {tests0['p_structure']:.2g}); nothing changed", {"before": tests0})
+        d = Diagnosis("adequate", alpha, chi2_0, dof_0, chi2_0, dof_0, sig_rep, sig_est, loc,
+                      [], [], base, dict(base), ev.count,
+                      "model adequate: the residuals are consistent with noise "
+                      f"(chi2/dof {chi2_0 / dof_0:.3g}, p = {tests0['p_chi2']:.2g}; "
+                      f"lag-1 autocorrelation {tests0['autocorrelation']:.3f}, "
+                      f"p = {tests0['p_structure']:.2g}); nothing changed",
+                      {"before": tests0, "noise": noise})
+        d.arrays = {**arrays, "residual_after": r.copy()}
+        return d
 
     current = dict(base)
     current_names = list(names)
@@ -373,19 +586,28 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
     r_cur, J_cur = r, Js
     remaining = list(cands)
     for _round in range(max_effects):
-        # ---------------- rank by the projected score test
-        Q, _ = np.linalg.qr(J_cur) if J_cur.size else (np.zeros((r_cur.size, 0)), None)
-        rows = []
+        # ---------------- rank by the projected score test (all candidates in one batch)
+        say(f"ranking {len(remaining)} candidate effects (score test)")
+        Q, _ = np.linalg.qr(J_cur)
+        pts, owners = [], []
         for c in remaining:
-            null = c.null()
-            try:
-                S = _jacobian(ev, {**current, **null}, [q.name for q in c.parameters],
-                              [q.step for q in c.parameters], r_cur / scale,
-                              lambda n, v, h: v + h)
-            except ComputationError as exc:
-                skipped.append({"effect": c.name, "reason": str(exc)})
+            for q in c.parameters:
+                p = {**current, **c.null()}
+                p[q.name] = q.null + q.step
+                pts.append(p)
+                owners.append(c.name)
+        sens = ev.batch(pts)
+        rows = []
+        i = 0
+        for c in remaining:
+            cols = sens[i:i + c.dim]
+            i += c.dim
+            if any(v is None for v in cols):
+                skipped.append({"effect": c.name,
+                                "reason": f"its simulation failed: {ev.last_error}"})
                 continue
-            S = S * scale
+            S = np.stack([(v * scale - r_cur) / q.step for v, q in zip(cols, c.parameters)],
+                         axis=1)
             St = S - Q @ (Q.T @ S)
             # S = dr/dphi with r = (y - m) / sigma: the chi2 falls along -S^T r
             U = -St.T @ r_cur
@@ -400,25 +622,31 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
             pval = float(stats.chi2.sf(T, c.dim))
             if c.one_sided and c.dim == 1:
                 pval = 0.5 * pval if T > 0 else 1.0
-            step = np.linalg.lstsq(St, -r_cur, rcond=None)[0]  # the Gauss-Newton step
+            step = _lsq_step(St, r_cur)  # the Gauss-Newton step
             rows.append({"effect": c.name, "score": T, "p_value": pval, "unconfounded": kept,
-                         "gauss_newton": {q.name: q.null + float(s) * 1.0
+                         "gauss_newton": {q.name: q.null + float(s)
                                           for q, s in zip(c.parameters, step)},
-                         "explanation": c.explanation, "_c": c})
+                         "explanation": c.explanation, "_c": c, "_S": S})
         rows.sort(key=lambda d: -d["score"])
-        ranking = [{k: v for k, v in d.items() if k != "_c"} for d in rows]
+        ranking = [{k: v for k, v in d.items() if not k.startswith("_")} for d in rows]
         # ---------------- refit the best few, accept by LR and BIC
         K = len(rows)
         best = None
-        for row in rows[:refit_top]:
+        for i_row, row in enumerate(rows[:refit_top]):
             c = row["_c"]
-            if row["unconfounded"] < 0.05:
-                continue  # the base parameters can mimic it: do not name it
-            res = _refit(ev, space, current_names, current, c, row["gauss_newton"], scale,
-                         max_nfev)
-            if res is None:
-                continue
-            d_chi2 = chi2_cur - res["chi2"]
+            if i_row and row["score"] < refit_ratio * rows[0]["score"]:
+                continue  # far behind the best: not worth a refit
+            if row["unconfounded"] < 0.05 or row["score"] <= 0:
+                continue  # the base parameters can mimic it (or it is unphysical)
+            say(f"refitting with {c.name}")
+            co = _Coords(space, current_names + [q.name for q in c.parameters], cands)
+            start = {**current, **{q.name: q.null for q in c.parameters}}
+            Jfull = np.hstack([J_cur, row["_S"]])
+            st = _lsq_step(Jfull, r_cur)
+            params, r_new, J_new, chi2_new, _ = _gauss_newton(ev, co, start, r_cur, Jfull,
+                                                              scale, max_iter, st, say,
+                                                              cheap)
+            d_chi2 = chi2_cur - chi2_new
             crit = stats.chi2.ppf(1 - alpha / max(K, 1), c.dim)
             bic_gain = d_chi2 - c.dim * np.log(r_cur.size)
             # it must also explain at least half of the misfit beyond noise: a candidate
@@ -427,8 +655,17 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
             row_ok = d_chi2 > crit and bic_gain > 0 and d_chi2 >= 0.5 * excess
             ranking[[x["effect"] for x in ranking].index(c.name)].update(
                 refit_delta_chi2=float(d_chi2), refit_accepted=bool(row_ok))
-            if row_ok and (best is None or res["chi2"] < best[1]["chi2"]):
-                best = (c, res, d_chi2)
+            if row_ok and (best is None or chi2_new < best[1]["chi2"]):
+                try:
+                    cov = np.linalg.pinv(J_new.T @ J_new)
+                    sg = np.sqrt(np.clip(np.diag(cov), 0, None))
+                except np.linalg.LinAlgError:
+                    sg = np.full(J_new.shape[1], np.nan)
+                k0 = len(current_names)
+                best = (c, {"chi2": chi2_new, "r": r_new, "J": J_new, "params": params,
+                            "effect_values": {q.name: params[q.name] for q in c.parameters},
+                            "sigma": {q.name: float(sg[k0 + i])
+                                      for i, q in enumerate(c.parameters)}}, d_chi2)
         if best is None:
             break
         c, res, d_chi2 = best
@@ -456,87 +693,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         verdict = "explained" if not alarm else "partly explained"
         if alarm:
             msg += "; a structured residual remains, " + _describe_location(locate(R_after, lift))
-    return Diagnosis(verdict, alpha, chi2_0, dof_0, chi2_cur, dof_cur, sig_rep, sig_est, loc,
-                     ranking, found, base, current, ev.count, msg,
-                     {"before": tests0, "after": tests_cur, "skipped": skipped})
-
-
-def _refit(ev: _Evaluator, space: Space, names: list[str], current: dict[str, float],
-           c: Candidate, start: Mapping[str, float], scale: float, max_nfev: int):
-    """Least squares over base (search coordinates) + effect parameters."""
-    eff = list(c.parameters)
-    base_names = [n for n in names if n in space.names]
-    extra = [n for n in names if n not in space.names]  # effects found earlier (plain)
-    x0, lo, hi, steps = [], [], [], []
-    for n in base_names:
-        b = space[n].bounds
-        x0.append(space[n].to_search(current[n]))
-        lo.append(b[0])
-        hi.append(b[1])
-        steps.append(1e-4 * (b[1] - b[0]))
-    prev = {q.name: q for cc in LIBRARY for q in cc.parameters}
-    for n in extra:
-        q = prev[n]
-        x0.append(current[n])
-        lo.append(min(q.lower, q.upper))
-        hi.append(max(q.lower, q.upper))
-        steps.append(abs(q.step))
-    for q in eff:
-        v = float(np.clip(start.get(q.name, q.null), min(q.lower, q.upper),
-                          max(q.lower, q.upper)))
-        x0.append(v)
-        lo.append(min(q.lower, q.upper))
-        hi.append(max(q.lower, q.upper))
-        steps.append(abs(q.step))
-    x0, lo, hi, steps = map(np.asarray, (x0, lo, hi, steps))
-    x0 = np.clip(x0, lo + 1e-12 * (hi - lo), hi - 1e-12 * (hi - lo))
-    allnames = base_names + extra + [q.name for q in eff]
-
-    def params(x):
-        d = dict(current)
-        for n, v in zip(allnames, x):
-            d[n] = space[n].from_search(v) if n in base_names else float(v)
-        return d
-
-    cache: dict[bytes, np.ndarray] = {}
-
-    def fun(x):
-        key = np.asarray(x).tobytes()
-        if key not in cache:
-            r = ev.batch([params(x)])[0]
-            cache[key] = np.full(len(ev.obs._y_obs), 1e6) if r is None else r * scale
-        return cache[key]
-
-    def jac(x):
-        r0 = fun(x)
-        pts = []
-        hs = []
-        for k in range(len(x)):
-            h = steps[k] if x[k] + steps[k] <= hi[k] else -steps[k]
-            xk = np.array(x, float)
-            xk[k] += h
-            pts.append(params(xk))
-            hs.append(h)
-        res = ev.batch(pts)
-        J = np.empty((r0.size, len(x)))
-        for k, (rk, h) in enumerate(zip(res, hs)):
-            J[:, k] = 0.0 if rk is None else (rk * scale - r0) / h
-        return J
-
-    try:
-        sol = optimize.least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf",
-                                     x_scale="jac", max_nfev=max_nfev)
-    except Exception:  # noqa: BLE001
-        return None
-    r = fun(sol.x)
-    J = jac(sol.x)
-    try:
-        cov = np.linalg.inv(J.T @ J)
-        sig = np.sqrt(np.clip(np.diag(cov), 0, None))
-    except np.linalg.LinAlgError:
-        sig = np.full(len(sol.x), np.nan)
-    p = params(sol.x)
-    k0 = len(base_names) + len(extra)
-    return {"chi2": float(r @ r), "r": r, "J": J, "params": p,
-            "effect_values": {q.name: p[q.name] for q in eff},
-            "sigma": {q.name: float(sig[k0 + i]) for i, q in enumerate(eff)}}
+    d = Diagnosis(verdict, alpha, chi2_0, dof_0, chi2_cur, dof_cur, sig_rep, sig_est, loc,
+                  ranking, found, base, current, ev.count, msg,
+                  {"before": tests0, "after": tests_cur, "skipped": skipped, "noise": noise})
+    d.arrays = {**arrays, "residual_after": r_cur.copy()}
+    return d

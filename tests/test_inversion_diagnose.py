@@ -25,7 +25,7 @@ def lift_of(t):
 
 def simulate(p):
     """Pins (T, P, 3): a bent line whose shape depends on E_a, plus effect signatures."""
-    lift = p.get("lift_scale", 1.0) * lift_of(TIMES + p.get("time_offset", 0.0)) \
+    lift = p.get("lift_scale", 1.0) * lift_of(TIMES + p.get("camera_dt", 0.0)) \
         + p.get("lift_offset", 0.0)
     k = 1 + 0.3 * np.log10(p["E_a"] / 1e8)
     shape = np.sin(np.pi * X) ** k
@@ -107,7 +107,7 @@ def test_noise_estimate_and_structure_statistic():
     ("clamp_slip", {"clamp_slip": 0.01}, "clamp_slip", 0.01),
     ("viscoelastic", {"visco_g": 0.5}, "visco_g", 0.5),
     ("membrane_offset", {"membrane_dz": 1.0}, "membrane_dz", 1.0),
-    ("camera_time_offset", {"time_offset": 0.03}, "time_offset", 0.03),
+    ("camera_time_offset", {"camera_dt": 0.03}, "camera_dt", 0.03),
 ])
 def test_each_library_effect_is_named_first(effect, params, key, truth):
     d = fit_and_diagnose(params)

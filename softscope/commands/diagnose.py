@@ -1,0 +1,551 @@
+"""``softscope diagnose``: after the inversion, is the misfit noise or missing physics?
+
+Reads the experiment file, the tracked trajectories and the inversion's ``result.json``;
+re-simulates the base fit and runs :func:`inversion.diagnose.diagnose` on a model of what
+the tracking pipeline reports (:class:`PipelineModel`):
+
+* the FE forward model of the experiment (the inversion's mesh), with a **discretisation
+  correction**: at the base fit the experiment is solved once more on a refined mesh; the
+  difference fine - coarse is the model-error estimate, added to every simulation times a
+  fitted factor ``model_error_scale`` (a nuisance parameter of the base model: 1 = the
+  refined mesh is exact, the data choose how far along the refinement direction the
+  continuum lies). Without it a control recording rendered from a finer truth mesh
+  false-alarms (the coarse mesh alone misses by ~0.3 mm, ten times the tracking noise);
+* the **registration** the tracker applies: it fixes the roll about the pin row from the
+  direction in which the pins next to the actuator move, taken as exactly +z. The
+  simulation goes through the same rule, so that the pins' real sideways motion there
+  (the width contracts as the beam stretches) does not read as a misfit;
+* the candidates that live in the observation rather than in the FE model: pins offset
+  from the surface along its normal (``pin_height``) and the right camera running late
+  (``camera_dt``: ``triangulate(left(X(t)), right(X(t + dt)))`` with the calibration's
+  cameras, mapped into the specimen frame by the tracker's registration from
+  ``trajectories.npz``; without ``--calib`` that candidate is skipped with a note).
+
+Writes ``DIR/diagnosis.json`` and ``DIR/fit.npz`` (see :func:`diagnose_files`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from softscope.errors import ComputationError, InputError
+
+NAME = "diagnose"
+HELP = "decide whether the fit's misfit is noise or missing physics; name, model and refit it"
+EXAMPLES = """
+softscope diagnose --experiment data/experiment.toml --observed track/trajectories.csv --fit inv/result.json --out diag
+softscope diagnose --experiment exp.toml --observed t.csv --fit inv/result.json --calib cal/calib.json --out diag
+softscope diagnose --experiment exp.toml --observed t.csv --fit inv/result.json --exclude pin_offset --alpha 0.001 --out diag
+"""
+
+DIAGNOSIS = "diagnosis.json"
+FIT = "fit.npz"
+#: the registration refinement: a small rigid motion of the whole record (rad, mm)
+REGISTRATION = ("reg_rx", "reg_ry", "reg_rz", "reg_tx", "reg_ty", "reg_tz")
+#: parameters the observation model handles itself (not the FE model)
+OBSERVATION_PARAMETERS = ("model_error_scale", "pin_height", "camera_dt") + REGISTRATION
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--experiment", required=True, metavar="EXP",
+                   help="the experiment file (experiment.toml)")
+    p.add_argument("--observed", required=True, metavar="CSV",
+                   help="3D pin trajectories (trajectories.csv from 'softscope track'; its "
+                        "trajectories.npz beside it gives the registration)")
+    p.add_argument("--fit", required=True, metavar="JSON",
+                   help="the inversion's result.json (the base fit)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output directory: diagnosis.json and fit.npz")
+    p.add_argument("--calib", metavar="JSON", help="the cameras (calib.json from 'softscope "
+                   "calibrate'); needed for the camera_time_offset candidate")
+    p.add_argument("--force", metavar="CSV", help="load-cell force CSV, as given to invert "
+                   "(default: the experiment file's observations.force_csv)")
+    p.add_argument("--alpha", type=float, default=0.01, metavar="A",
+                   help="false-alarm rate of the detection (default 0.01)")
+    p.add_argument("--exclude", nargs="*", default=[], metavar="NAME",
+                   help="candidate effects to leave out (e.g. pin_offset)")
+    p.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="local worker processes (default 2; 1 = in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a Dask scheduler (tcp://host:8786) to run the simulations on")
+    p.add_argument("--fine-mesh", metavar="NX,NY,NZ",
+                   help="the refined mesh of the discretisation correction (default: twice "
+                        "the cells along x, 5/3 across; 'none' to skip the correction)")
+
+
+# --------------------------------------------------------------------------- the model
+def _roll_to_actuator(Z: np.ndarray, X: np.ndarray, actuator_x: float) -> np.ndarray:
+    """Apply the tracker's roll rule (tracking.register.register_clamped): rotate about the
+    pin row (x axis through the pins' median y, z) so that the principal direction of
+    motion of the pins nearest the actuator is +z."""
+    P = len(X)
+    k = max(1, min(3, P // 6))
+    act = np.argsort(np.abs(X[:, 0] - actuator_x))[:k]
+    D = (Z[:, act] - Z[0, act][None]).reshape(-1, 3)
+    D = D[np.isfinite(D).all(1)]
+    if len(D) < 2:
+        return Z
+    nrm = np.linalg.norm(D, axis=1)
+    if nrm.max() < 1e-9:
+        return Z
+    _, _, vt = np.linalg.svd(D, full_matrices=False)
+    d = vt[0] * np.sign(vt[0] @ D[np.argmax(nrm)])
+    th = np.arctan2(d[1], d[2])
+    c, s = np.cos(th), np.sin(th)
+    y0, z0 = float(np.median(X[:, 1])), float(np.median(X[:, 2]))
+    out = Z.copy()
+    dy, dz = Z[..., 1] - y0, Z[..., 2] - z0
+    out[..., 1] = y0 + c * dy - s * dz
+    out[..., 2] = z0 + s * dy + c * dz
+    return out
+
+
+def _midpoint(cams, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
+    """Midpoint triangulation of pixel pairs (N, 2) through two cameras."""
+    o1, d1 = cams[0].rays(uv_l)
+    o2, d2 = cams[1].rays(uv_r)
+    w = o1 - o2
+    a, b, c = np.sum(d1 * d1, -1), np.sum(d1 * d2, -1), np.sum(d2 * d2, -1)
+    d, e = np.sum(d1 * w, -1), np.sum(d2 * w, -1)
+    den = a * c - b * b
+    s = (b * e - c * d) / den
+    t = (a * e - b * d) / den
+    return 0.5 * ((o1 + s[:, None] * d1) + (o2 + t[:, None] * d2))
+
+
+class PipelineModel:
+    """``params -> {"pins": (F, P, 3) as the tracker reports them, "force": (F,)}``.
+
+    Picklable (the FE set-up is rebuilt once per process). ``correction`` (F, P, 3) mm is
+    the discretisation correction (times ``model_error_scale``); ``cameras`` the (left,
+    right) cameras in the specimen frame (for ``camera_dt``); ``actuator_x`` where the
+    tracker's roll rule looks. A parameter ``_mesh = 1`` returns the raw FE pins of the
+    refined mesh instead (``_mesh = 0``: of the coarse mesh, no correction or observation).
+    """
+
+    def __init__(self, problem, fine_problem=None, correction=None, cameras=None,
+                 actuator_x: float | None = None, normal_step_mm: float = 0.5):
+        import dataclasses
+
+        from fem.forward import ForwardModel
+
+        self.problem = problem
+        X = np.asarray(problem.pins, float).reshape(-1, 3)
+        self.X = X
+        lo, hi = np.zeros(3), np.array([problem.length, problem.width, problem.thickness])
+        h = normal_step_mm
+        aux = [np.clip(X + s * h * e, lo, hi) for e in np.eye(3)[:2] for s in (1.0, -1.0)]
+        self._aux_dx = [(a - b)[:, k] for k, (a, b) in enumerate([(aux[0], aux[1]),
+                                                                   (aux[2], aux[3])])]
+        pins = np.concatenate([X] + aux)
+        self.coarse = ForwardModel(dataclasses.replace(problem, pins=tuple(map(tuple, pins))))
+        self.fine = None if fine_problem is None else ForwardModel(fine_problem)
+        self.correction = None if correction is None else np.asarray(correction, float)
+        self.cameras = cameras
+        self.actuator_x = actuator_x
+        self._memo: dict[tuple, dict] = {}
+
+    def with_correction(self, correction) -> "PipelineModel":
+        new = PipelineModel.__new__(PipelineModel)
+        new.__dict__.update(self.__dict__)
+        new.correction = None if correction is None else np.asarray(correction, float)
+        new._memo = {}
+        return new
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_memo"] = {}
+        return d
+
+    @staticmethod
+    def fe_key(params) -> tuple:
+        return tuple(sorted((k, float(v)) for k, v in params.items()
+                            if k not in OBSERVATION_PARAMETERS and not k.startswith("_")))
+
+    def remember(self, params, raw: dict, size: int = 64) -> None:
+        if len(self._memo) >= size:
+            self._memo.pop(next(iter(self._memo)))
+        self._memo[self.fe_key(params)] = raw
+
+    def _fe(self, fe: dict) -> dict:
+        key = self.fe_key(fe)
+        if key not in self._memo:
+            self.remember(fe, self.coarse(fe), 8)
+        return self._memo[key]
+
+    def __call__(self, params):
+        params = dict(params)
+        mesh = params.pop("_mesh", None)
+        raw = params.pop("_raw", None)
+        obs = {k: float(params.pop(k)) for k in OBSERVATION_PARAMETERS if k in params}
+        if raw:
+            return {"raw": self.coarse(params)}
+        if mesh is not None and mesh >= 1:
+            if self.fine is None:
+                raise ComputationError("no refined mesh set up")
+            return {"pins": self.fine(params)["pins"]}
+        out = self._fe(params)
+        P = len(self.X)
+        allp = out["pins"]
+        S = allp[:, :P]
+        if mesh is not None:
+            return {"pins": S}
+        if self.correction is not None:
+            S = S + obs.get("model_error_scale", 1.0) * self.correction
+        h = obs.get("pin_height", 0.0)
+        if h:
+            tx = allp[:, P:2 * P] - allp[:, 2 * P:3 * P]
+            ty = allp[:, 3 * P:4 * P] - allp[:, 4 * P:5 * P]
+            n = np.cross(tx, ty)
+            n /= np.linalg.norm(n, axis=-1, keepdims=True)
+            n *= np.sign(n[..., 2:3])  # top-face pins: the outward normal points up
+            S = S + h * n
+        dt = obs.get("camera_dt", 0.0)
+        if dt:
+            if self.cameras is None:
+                raise ComputationError("camera_dt needs the cameras (--calib)")
+            from scipy.interpolate import CubicSpline
+
+            t = np.asarray(self.problem.frame_times, float)
+            cs = CubicSpline(t, S, axis=0)
+            Sr = cs(np.clip(t + dt, t[0], t[-1]))
+            flat_l, flat_r = S.reshape(-1, 3), Sr.reshape(-1, 3)
+            uv_l = self.cameras[0].project(flat_l)
+            uv_r = self.cameras[1].project(flat_r)
+            S = _midpoint(self.cameras, uv_l, uv_r).reshape(S.shape)
+        if self.actuator_x is not None:
+            S = _roll_to_actuator(S, self.X, self.actuator_x)
+        rv = np.array([obs.get(k, 0.0) for k in REGISTRATION])
+        if np.any(rv):
+            from calibration.camera import rodrigues
+
+            c0 = self.X.mean(0)
+            S = (S - c0) @ rodrigues(rv[:3]).T + c0 + rv[3:]
+        res = {"pins": S}
+        if "force" in out:
+            res["force"] = out["force"]
+        return res
+
+
+class RoutingExecutor:
+    """Run only the FE solves on ``pool`` (one per distinct set of FE parameters); apply
+    the observation model (correction, registration, pin height, camera delay) here, so
+    that a sensitivity to an observation parameter costs no simulation."""
+
+    def __init__(self, model: PipelineModel, pool):
+        self.model = model
+        self.pool = pool
+        self.solves = 0
+
+    def run(self, jobs):
+        from inversion.executors import Outcome
+
+        m = self.model
+        need, errors = {}, {}
+        for key, params in jobs:
+            if "_mesh" in params:
+                need.setdefault(("mesh", key), params)
+                continue
+            fk = m.fe_key(params)
+            if fk not in m._memo and fk not in need:
+                need[fk] = params
+        if need:
+            items = list(need.items())
+            sub = []
+            for i, (fk, p) in enumerate(items):
+                if "_mesh" in p:
+                    sub.append((i, dict(p)))
+                else:
+                    sub.append((i, {**{k: v for k, v in p.items()
+                                       if k not in OBSERVATION_PARAMETERS}, "_raw": 1.0}))
+                    self.solves += 1
+            direct = {}
+            for o in self.pool.run(sub):
+                fk, p = items[o.key]
+                if not o.ok:
+                    errors[fk] = o.error
+                elif "_mesh" in p:
+                    direct[fk] = o.value
+                else:
+                    m.remember(p, o.value["raw"])
+        for key, params in jobs:
+            fk = ("mesh", key) if "_mesh" in params else m.fe_key(params)
+            if fk in errors:
+                yield Outcome(key, None, errors[fk])
+            elif "_mesh" in params:
+                yield Outcome(key, direct[fk])
+            else:
+                try:
+                    yield Outcome(key, m(params))
+                except Exception as exc:  # noqa: BLE001 - a failed evaluation is an outcome
+                    yield Outcome(key, None, f"{type(exc).__name__}: {exc}")
+
+    def close(self) -> None:
+        self.pool.close()
+
+
+# --------------------------------------------------------------------------- helpers
+def _read_fit(path: Path, space) -> tuple[dict[str, float], dict[str, Any]]:
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found (the inversion's result.json)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not a JSON file: {exc}") from None
+    params = doc.get("parameters") if isinstance(doc, dict) else None
+    if not isinstance(params, dict):
+        raise InputError(f"{path}: no 'parameters' object: is it an inversion result.json?")
+    fit = {}
+    for n in space.names:
+        entry = params.get(n)
+        v = entry.get("value") if isinstance(entry, dict) else entry
+        if not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise InputError(f"{path}: parameters.{n}.value missing or not a number (the "
+                             "experiment's unknowns must match the fit's)")
+        fit[n] = float(v)
+    return fit, doc
+
+
+def _cameras_in_specimen_frame(calib: Path, observed: Path):
+    """The calibrated cameras mapped into the specimen frame by the tracker's registration
+    (``trajectories.npz`` beside the CSV: X_spec = R Y + t)."""
+    from tracking.pipeline import load_cameras
+
+    npz = observed.with_suffix(".npz")
+    if not npz.exists():
+        raise InputError(f"{npz}: not found; the camera_time_offset candidate needs the "
+                         "tracker's registration (trajectories.npz beside the CSV)")
+    with np.load(npz, allow_pickle=False) as d:
+        if "R" not in d.files or "t" not in d.files:
+            raise InputError(f"{npz}: no registration (R, t)")
+        R, t = np.asarray(d["R"], float), np.asarray(d["t"], float)
+    cams = load_cameras(calib)
+    out = []
+    for c in cams:
+        Rc = c.R @ R.T
+        out.append(c.with_pose(Rc, c.t - Rc @ t))
+    return tuple(out)
+
+
+def _fine_mesh(text: str | None, mesh: Sequence[int]):
+    if text is not None and text.strip().lower() == "none":
+        return None
+    if text:
+        from softscope.commands.invert import _mesh
+
+        return _mesh(text)
+    nx, ny, nz = mesh
+    return (2 * nx, int(np.ceil(5 * ny / 3)), nz)
+
+
+# --------------------------------------------------------------------------- the function
+def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), workers=2,
+                   force=None, scheduler=None, progress=None, calib=None,
+                   fine_mesh: str | None = None, model_error_fraction: float = 0.25,
+                   systematic: float = 0.5) -> dict:
+    """Diagnose an inversion's base fit and write ``out/diagnosis.json`` and ``out/fit.npz``.
+
+    Parameters
+    ----------
+    experiment, observed, fit : the experiment file, trajectories.csv and result.json.
+    out : output directory (created).
+    alpha : false-alarm rate; exclude : candidate names to leave out; workers : local
+    processes (1 = in-process); force : the load-cell CSV given to the inversion;
+    scheduler : a Dask scheduler address; progress : ``callable(str)`` for status lines;
+    calib : the cameras' file (the camera_time_offset candidate needs it); fine_mesh :
+    ``"NX,NY,NZ"`` of the discretisation correction (``"none"``: no correction);
+    model_error_fraction : the model-error sigma added in quadrature, as a fraction of the
+    correction; systematic : the tracking's systematic error (calibration, registration,
+    smooth in space and time like physics), as a fraction of its reported sigma, added in
+    quadrature.
+
+    Returns
+    -------
+    dict: the content of diagnosis.json (:meth:`Diagnosis.to_dict` + ``summary`` +
+    ``moduli`` before / after + ``model_error`` + ``timing_s``).
+    """
+    from inversion import ObservationBlock, Observations, Real, Space
+    from inversion.diagnose import diagnose, library
+    from inversion.executors import make_executor
+    from softscope.commands.invert import read_force, read_trajectories
+    from softscope.experiment import load_experiment
+
+    say = progress or (lambda msg: None)
+    t0 = time.perf_counter()
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    exp_path, obs_path, fit_path, out = Path(experiment), Path(observed), Path(fit), Path(out)
+    exp = load_experiment(exp_path)
+    space = exp.space()
+    base_fit, fit_doc = _read_fit(fit_path, space)
+    y, s = read_trajectories(obs_path, exp)
+    blocks = [ObservationBlock("pins", y, np.where(np.isnan(y), 1.0, s))]
+    if force is None and getattr(exp, "observations", None) is not None \
+            and exp.observations.force_csv is not None:
+        force = exp.force_path(exp_path)
+        if not force.is_file():
+            raise InputError(f"{exp_path}: observations.force_csv: {force} not found (give "
+                             "--force, or fix the path; it is relative to the experiment "
+                             "file)")
+    if force is not None:
+        fsig = getattr(getattr(exp, "observations", None), "force_sigma_n", None)
+        fy, fs = read_force(force, exp, fsig)
+        blocks.append(ObservationBlock("force", fy, np.where(np.isnan(fy), 1.0, fs)))
+    obs = Observations(blocks)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a directory")
+    cands = list(library(exclude))
+    notes: list[str] = []
+    cameras = None
+    if calib is not None:
+        cameras = _cameras_in_specimen_frame(Path(calib), obs_path)
+    else:
+        drop = [c.name for c in cands if c.requires == "calibration"]
+        cands = [c for c in cands if c.requires != "calibration"]
+        if drop:
+            notes.append(f"{', '.join(drop)} skipped: it needs the cameras (--calib)")
+    model_doc = fit_doc.get("model", {}) if isinstance(fit_doc.get("model"), dict) else {}
+    mesh = tuple(model_doc.get("mesh") or ()) or None
+    levels = int(model_doc.get("levels") or 32)
+    problem = exp.to_problem(mesh=mesh, levels=levels)
+    fm_mesh = _fine_mesh(fine_mesh, problem.mesh)
+    fine_problem = None
+    if fm_mesh is not None:
+        import dataclasses
+
+        fine_problem = dataclasses.replace(problem, mesh=tuple(fm_mesh), levels=12)
+    sup, lifted = exp.supports()
+    act = sup[lifted]
+    model = PipelineModel(problem, fine_problem, None, cameras,
+                          actuator_x=0.5 * (act.x_min + act.x_max))
+
+    ex_spec = scheduler if scheduler else ("serial" if workers == 1 else "processes")
+    if isinstance(ex_spec, str) and scheduler and "://" not in ex_spec:
+        ex_spec = f"tcp://{ex_spec}"
+    timing = {}
+    correction = None
+    pool = make_executor(model, ex_spec, n_workers=None if scheduler or workers == 1
+                         else workers)
+    rex = RoutingExecutor(model, pool)
+    try:
+        if fine_problem is not None:
+            say(f"discretisation check: solving the base fit on the refined mesh "
+                f"{'x'.join(map(str, fm_mesh))} (and on {'x'.join(map(str, problem.mesh))})")
+            t1 = time.perf_counter()
+            outs = {o.key: o for o in rex.run([(0, {**base_fit, "_mesh": 1.0}),
+                                               (1, {**base_fit, "_mesh": 0.0})])}
+            if not (outs[0].ok and outs[1].ok):
+                raise ComputationError("the discretisation check failed: "
+                                       f"{outs[0].error or outs[1].error}")
+            correction = np.asarray(outs[0].value["pins"]) - np.asarray(outs[1].value["pins"])
+            timing["refined_mesh"] = time.perf_counter() - t1
+        model.correction = correction
+        extra = [Real(n, -0.01, 0.01, unit="rad") for n in REGISTRATION[:3]] + \
+            [Real(n, -0.5, 0.5, unit="mm") for n in REGISTRATION[3:]]
+        fit0 = dict(base_fit) | {n: 0.0 for n in REGISTRATION}
+        model_sigma = None
+        if correction is not None:
+            extra.append(Real("model_error_scale", 0.0, 3.0))
+            fit0["model_error_scale"] = 1.0
+            model_sigma = model_error_fraction * np.abs(correction)
+        fit_space = Space(list(space.parameters) + extra)
+        t2 = time.perf_counter()
+        d = diagnose(model, obs, fit_space, fit0, candidates=cands, alpha=alpha,
+                     lift=np.asarray(exp.load.lift_mm, float), executor=rex,
+                     polish_base=4, max_iter=8, progress=say, model_sigma=model_sigma,
+                     systematic=systematic, cheap=OBSERVATION_PARAMETERS)
+        timing["diagnosis"] = time.perf_counter() - t2
+        sims = {o.key: o for o in rex.run([(0, d.params_before), (1, d.params_after)])}
+    finally:
+        rex.close()
+    if not (sims[0].ok and sims[1].ok):
+        raise ComputationError(f"re-simulating the fits failed: {sims[0].error or sims[1].error}")
+    sim_base = np.asarray(sims[0].value["pins"])
+    sim_final = np.asarray(sims[1].value["pins"]) if d.found else sim_base
+    doc = d.to_dict()
+    doc["summary"] = d.summary() + ("\n" + "\n".join(notes) if notes else "")
+    doc["notes"] = notes
+    doc["moduli"] = {"before": {n: d.params_before[n] for n in space.names},
+                     "after": {n: d.params_after[n] for n in space.names},
+                     "inversion": base_fit}
+    if len(space.names) >= 2 and {"E_a", "E_b"} <= set(space.names):
+        doc["moduli"]["ratio_E_a_E_b"] = {
+            k: d.params_before["E_a"] / d.params_before["E_b"] if k == "before"
+            else d.params_after["E_a"] / d.params_after["E_b"] for k in ("before", "after")}
+    doc["model_error"] = None if correction is None else {
+        "method": "defect correction: (refined - inversion mesh) at the base fit, times the "
+                  "fitted model_error_scale",
+        "mesh": list(problem.mesh), "refined_mesh": list(fm_mesh),
+        "correction_rms_mm": float(np.sqrt(np.mean(correction ** 2))),
+        "correction_max_mm": float(np.abs(correction).max()),
+        "model_sigma": f"{model_error_fraction:g} x |correction| in quadrature",
+        "model_error_scale": {"before": d.params_before.get("model_error_scale"),
+                              "after": d.params_after.get("model_error_scale")}}
+    doc["registration_refinement"] = {n: d.params_after.get(n) for n in REGISTRATION}
+    doc["fe_solves"] = rex.solves
+    doc["inputs"] = {"experiment": str(exp_path), "observed": str(obs_path),
+                     "fit": str(fit_path), "calib": None if calib is None else str(calib),
+                     "force": None if force is None else str(force),
+                     "excluded": list(exclude)}
+    timing["total"] = time.perf_counter() - t0
+    doc["timing_s"] = timing
+    out.mkdir(parents=True, exist_ok=True)
+
+    def full(vec):
+        f = np.full(obs.size, np.nan)
+        f[obs.observed] = vec
+        return obs.split(f)["pins"]
+
+    np.savez_compressed(
+        out / FIT, times_s=exp.frame_times, lift_mm=np.asarray(exp.load.lift_mm, float),
+        pin_names=np.array(exp.pins.pin_names, dtype=str), observed=y, sigma=s,
+        simulated_base=sim_base, simulated_final=sim_final,
+        residual_before=full(d.arrays["residual_before"]),
+        residual_after=full(d.arrays["residual_after"]))
+    (out / DIAGNOSIS).write_text(json.dumps(_clean(doc), indent=2, default=_default,
+                                            allow_nan=False))
+    return doc
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe: non-finite floats become null, tuples lists, numpy scalars Python."""
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _clean(x.tolist())
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return str(obj)
+
+
+def run(args: argparse.Namespace, ctx: Any) -> int:
+    doc = diagnose_files(args.experiment, args.observed, args.fit, args.out,
+                         alpha=args.alpha, exclude=tuple(args.exclude or ()),
+                         workers=args.workers, force=args.force, scheduler=args.scheduler,
+                         progress=ctx.info, calib=args.calib, fine_mesh=args.fine_mesh)
+    ctx.emit({k: doc[k] for k in ("verdict", "found", "chi2_before", "dof_before",
+                                  "chi2_after", "dof_after", "moduli", "timing_s")}
+             | {"diagnosis": str(Path(args.out) / DIAGNOSIS)},
+             doc["summary"] + f"\nwrote {Path(args.out) / DIAGNOSIS} and "
+             f"{Path(args.out) / FIT}")
+    return 0
