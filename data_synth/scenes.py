@@ -60,7 +60,29 @@ EFFECTS: dict[str, EffectSpec] = {e.name: e for e in [
                "the membrane sits this far above the bottom face instead of on it"),
     EffectSpec("camera_time_offset", 0.01, "s",
                "the right camera's frames are taken this much later than the left's"),
+    EffectSpec("pin_misplaced", 1.0, "mm",
+               "one pin (the one nearest x = 0.4 L, clear of the clamps and the pusher) is "
+               "glued this far along +x from the position the experiment file states"),
 ]}
+
+
+def misplaced_pin(scene: "Scene") -> int | None:
+    """Index of the pin the ``pin_misplaced`` effect moves (None when the effect is off)."""
+    if "pin_misplaced" not in scene.effects or not len(scene.pins.material_mm):
+        return None
+    P = scene.pins.array()
+    return int(np.argmin(np.abs(P[:, 0] - 0.4 * scene.geometry.length_mm)))
+
+
+def true_pin_material(scene: "Scene") -> np.ndarray:
+    """The pins' real material coordinates (P, 3): the nominal ones, except where a
+    concealed effect (``pin_misplaced``) moved one; clipped into the specimen."""
+    P = scene.pins.array().copy()
+    k = misplaced_pin(scene)
+    if k is not None:
+        P[k, 0] = float(np.clip(P[k, 0] + scene.effects["pin_misplaced"], 0.0,
+                                scene.geometry.length_mm))
+    return P
 
 
 def parse_effects(items: list[str] | tuple[str, ...] | None) -> dict[str, float]:

@@ -18,7 +18,9 @@ Effects (magnitudes as in :data:`data_synth.scenes.EFFECTS`):
 - compressibility: Poisson's ratio = magnitude;
 - actuator_error: the real lift is (1 + m) times the reported one;
 - membrane_offset: the membrane sits ``m`` mm above the bottom face;
-- camera_time_offset: nothing here (the dataset writer shifts the right camera in time).
+- camera_time_offset: nothing here (the dataset writer shifts the right camera in time);
+- pin_misplaced: the pin nearest x = 0.4 L sits ``m`` mm along +x from its nominal
+  material position (outside the diagnosis's library: a gluing error).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from data_synth.scenes import Scene
+from data_synth.scenes import Scene, true_pin_material
 from data_synth.state import Truth
 from fem.forward import BeamProblem, ForwardModel, Support
 from softscope.errors import InputError
@@ -101,7 +103,7 @@ def problem_from_scene(scene: Scene, mesh: tuple[int, int, int] | None = None,
         length=g.length_mm, width=g.width_mm, thickness=g.thickness_mm,
         mesh=tuple(int(v) for v in (mesh or scene.truth_mesh)), supports=sup,
         lift_times=tuple(t_hist), lift_mm=tuple(lift), frame_times=tuple(times),
-        pins=tuple(map(tuple, scene.pins.array())), material=model, inclusion=kind,
+        pins=tuple(map(tuple, true_pin_material(scene))), material=model, inclusion=kind,
         force_from=lifted, defaults=defaults, z_breaks=tuple(zb), levels=levels)
 
 
@@ -180,5 +182,6 @@ def simulate(scene: Scene, mesh: tuple[int, int, int] | None = None) -> Truth:
         record["lift_force_N_max"] = float(np.abs(out["force"]).max())
     return Truth(times=np.asarray(scene.times, float), points=m.points[None] + u,
                  triangles=m.boundary_triangles(), X_ref=m.points.copy(), pins=pins,
-                 pin_normals=_pin_normals(fm, u, scene.pins.array()), lift_mm=lift_real,
+                 pin_normals=_pin_normals(fm, u, true_pin_material(scene)),
+                 lift_mm=lift_real,
                  params=record, effects=dict(scene.effects), model="fem").check()
