@@ -151,6 +151,22 @@ def _select_row(det: Detections, n: int) -> Detections:
     return det.subset(np.isin(np.arange(len(det)), chosen))
 
 
+def _replace_rows(det: Detections, at: np.ndarray, new: Detections) -> Detections:
+    """``det`` with its entries ``at`` replaced by ``new`` (same order)."""
+    if len(at) == 0:
+        return det
+    out = {}
+    for name in ("uv", "cov", "amplitude", "radius", "rms", "ok", "shape"):
+        a = getattr(det, name)
+        if a is None:
+            out[name] = None
+            continue
+        a = a.copy()
+        a[at] = getattr(new, name)
+        out[name] = a
+    return Detections(**out)
+
+
 class PinTracker:
     """Tracks ``n_pins`` pins through the frames of one camera.
 
@@ -353,6 +369,17 @@ class PinTracker:
                 keep_i = ok[i, j1[i]]
                 ok[:, j1[i]] = False
                 ok[i, j1[i]] = keep_i
+            # A pin the band-pass misses (a thin ellipse at a grazing angle beside a dark
+            # clamp) is fitted at its corrected prediction instead, if it was seen lately:
+            # the fit and the checks below decide, as for any seed.
+            lone = np.where(~ok.any(1) & (self.gap <= 5))[0]
+            if len(lone):
+                seeds = np.concatenate([seeds, pred[lone]])
+                D = np.concatenate([D, np.linalg.norm(pred[:, None, :] - pred[None, lone, :],
+                                                      axis=2)], 1)
+                extra = np.zeros((P, len(lone)), bool)
+                extra[lone, np.arange(len(lone))] = True
+                ok = np.concatenate([ok, extra], 1)
             big = 1e6
             rows, cols = linear_sum_assignment(np.where(ok, D, big))
             sel = np.where(ok, D, big)[rows, cols] < big
@@ -367,6 +394,21 @@ class PinTracker:
                 det = fit_pins(image, seeds[cols], self.radius, self.polarity,
                                self.cfg_det.model, self.cfg_det.iterations,
                                self.cfg_det.model_sigma_px, init_shape=self.shape[rows])
+                # A warm start can slide into a wrong local minimum (a thin ellipse traded
+                # for a wide blurry one, the contrast dropping): such fits are redone from
+                # the cold start, which is kept unless it fits the pixels clearly worse
+                # (the two minima's residuals are often within a few per cent).
+                if det.shape is not None:
+                    lk0 = self.shape[rows, 3]
+                    sus = np.isfinite(lk0) & (
+                        ~det.ok | (np.abs(det.amplitude) < 0.8 * self.ref_amp[rows])
+                        | (np.abs(det.shape[:, 3] - lk0) > 0.4))
+                    if sus.any():
+                        cold = fit_pins(image, seeds[cols[sus]], self.radius, self.polarity,
+                                        self.cfg_det.model, self.cfg_det.iterations,
+                                        self.cfg_det.model_sigma_px)
+                        better = cold.ok & (~det.ok[sus] | (cold.rms < 1.05 * det.rms[sus]))
+                        det = _replace_rows(det, np.where(sus)[0][better], cold.subset(better))
                 tol = np.minimum((1 + self.config.radius_tolerance)
                                  * (1 + 0.25 * self.gap[rows]), 2.5)
                 rr = det.radius / self.ref_radius[rows]
