@@ -105,9 +105,10 @@ def test_an_empty_run_directory(tmp_path):
     assert text.count("was not run") >= 6 and "<img" not in text
 
 
-def test_report_command(run, tmp_path, capsys):
+def test_report_command(tmp_path, capsys):
+    (tmp_path / "run").mkdir()
     out = tmp_path / "cli.html"
-    assert main(["report", str(run), "--out", str(out), "--json", "-q"]) == 0
+    assert main(["report", str(tmp_path / "run"), "--out", str(out), "--json", "-q"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["report"] == str(out) and out.stat().st_size == res["bytes"]
     assert main(["report", str(tmp_path / "missing")]) == 2

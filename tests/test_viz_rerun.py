@@ -61,6 +61,12 @@ def values_at(entity: dict, column: str, timeline: str, index: int) -> list:
     raise AssertionError(f"no row at {timeline} = {index}")
 
 
+def text_of(e: dict) -> str:
+    """The (last) TextDocument text of an entity."""
+    rb = [b for b in e["batches"] if "TextDocument:text" in b.schema.names][-1]
+    return rb.column("TextDocument:text").to_pylist()[-1][0]
+
+
 def frames(e: dict, timeline: str = paths.FRAME) -> list[int]:
     v = e["index"][timeline]
     return sorted(int(x.total_seconds()) if hasattr(x, "total_seconds") else int(x) for x in v)
@@ -142,7 +148,8 @@ def test_camera_poses_are_in_the_specimen_frame(run, full):
     for cam in CameraGroup.load(run / "calibrate" / "calib.json").cameras:
         e = ents[paths.camera(cam.name)]
         col = next(c for c in e["columns"] if c.startswith("Transform3D:translation"))
-        trans = np.array(e["batches"][0].column(col).to_pylist()[0]).ravel()
+        rb = next(b for b in e["batches"] if col in b.schema.names)
+        trans = np.array(rb.column(col).to_pylist()[0]).ravel()
         np.testing.assert_allclose(trans, R @ cam.center + t, atol=1e-3)
 
 
@@ -178,8 +185,9 @@ def test_a_partial_run_is_logged_with_notes(run, tmp_path):
     assert "stage diagnose skipped" in logged.skipped["diagnosis"]
     ents = read_rrd(path)
     assert paths.OBSERVED_PINS in ents and paths.camera(logged.cameras[0]) in ents
-    assert not any(p.startswith((paths.BO, paths.DIAGNOSIS, paths.SURFACE)) for p in ents)
-    doc = ents[paths.RUN_SUMMARY]["batches"][0].column("TextDocument:text").to_pylist()[0][0]
+    assert not any(p.startswith((paths.BO, paths.SURFACE, paths.RESIDUALS)) for p in ents)
+    assert "not in this run (skipped)" in text_of(ents[paths.DIAGNOSIS_SUMMARY])
+    doc = text_of(ents[paths.RUN_SUMMARY])
     assert "not logged" in doc and "journal.sqlite" in doc
 
 

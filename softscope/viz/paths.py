@@ -17,6 +17,7 @@ The tree (``world`` is the specimen frame: mm, x along the specimen, z up)::
     calibration/report                    per-view errors (TextDocument, static)
     bo/loss/{phase}, bo/best              log10 chi2 per evaluation (Scalars) [evaluation]
     bo/parameters/{name}                  each parameter (log10 for log ones)  [evaluation]
+    bo/convergence                        log10 chi2 per evaluation (BarChart, static)
     residuals/base|final                  pin x frame x axis normalised residuals (Tensor)
     residuals/norm_base|norm_final        pin x frame RMS normalised residual (Tensor)
     diagnosis/summary                     the diagnosis (TextDocument, markdown)
@@ -116,6 +117,8 @@ BO = "bo"
 BO_LOSS = f"{BO}/loss"
 BO_BEST = f"{BO}/best"
 BO_PARAMETERS = f"{BO}/parameters"
+#: the same losses as one static bar chart (visible whatever timeline is selected)
+BO_CONVERGENCE = f"{BO}/convergence"
 
 
 def bo_loss(phase: str) -> str:

@@ -212,6 +212,11 @@ FIT_COLORS = {"base": (70, 130, 230), "final": (240, 120, 40)}
 OBSERVED_COLOR = (40, 200, 90)
 
 
+def rr_radius(rr: Any, points: float) -> Any:
+    """A radius in screen points (constant size whatever the zoom)."""
+    return rr.Radius.ui_points(points)
+
+
 def _to_u8(img: np.ndarray) -> np.ndarray:
     img = np.asarray(img)
     if img.dtype == np.uint8:
@@ -394,8 +399,9 @@ class _Context:
                 bad = (int(k), cam.name) in rejected
                 pts = det.corners if det is not None else np.zeros((0, 2))
                 self.rec.log(paths.calibration_corners(cam.name),
-                             self.rr.Points2D(pts, radii=2.0,
-                                              colors=(230, 60, 60) if bad else (60, 220, 60)))
+                             self.rr.Points2D(pts,
+                                              colors=(230, 60, 60) if bad else (60, 220, 60),
+                                              radii=rr_radius(self.rr, 2.5)))
                 self.count(f"calibration_images/{cam.name}")
         self.rec.reset_time()
 
@@ -460,8 +466,9 @@ class _Context:
             for c, cam in enumerate(cams[:uv.shape[0]]):
                 ok = np.isfinite(uv[c, f]).all(axis=1)
                 rec.log(paths.pins_2d(cam),
-                        rr.Points2D(uv[c, f, ok], radii=3.0, colors=colors[ok],
-                                    labels=[names[p] for p in np.flatnonzero(ok)]))
+                        rr.Points2D(uv[c, f, ok], radii=rr_radius(rr, 3.5), colors=colors[ok],
+                                    labels=[names[p] for p in np.flatnonzero(ok)],
+                                    show_labels=False))
                 self.count(f"pins_2d/{cam}")
                 lo = 0 if tail == 0 else max(0, f - tail)
                 strips, cols = [], []
@@ -473,7 +480,7 @@ class _Context:
                         cols.append(colors[p])
                 rec.log(paths.tracks_2d(cam),
                         rr.LineStrips2D(strips, colors=np.asarray(cols, np.uint8).reshape(-1, 3),
-                                        radii=1.0))
+                                        radii=rr_radius(rr, 1.0)))
                 self.count(f"tracks_2d/{cam}")
             ok = np.isfinite(X[f]).all(axis=1)
             rec.log(paths.OBSERVED_PINS,
@@ -508,7 +515,8 @@ class _Context:
                 ok = np.isfinite(sim[f]).all(axis=1)
                 rec.log(paths.simulated_pins(kind),
                         rr.Points3D(sim[f, ok], radii=0.5, colors=FIT_COLORS[kind],
-                                    labels=[names[p] for p in np.flatnonzero(ok)]))
+                                    labels=[names[p] for p in np.flatnonzero(ok)],
+                                    show_labels=False))
                 self.count(f"pins_3d/simulated_{kind}")
                 both = ok & np.isfinite(obs[f]).all(axis=1)
                 rec.log(paths.residual_arrows(kind),
@@ -520,7 +528,7 @@ class _Context:
                     if W is not None:
                         for cam in cams:
                             rec.log(paths.simulated_2d(cam.name),
-                                    rr.Points2D(cam.project(W), radii=2.0,
+                                    rr.Points2D(cam.project(W), radii=rr_radius(rr, 2.5),
                                                 colors=FIT_COLORS[kind]))
                             self.count(f"simulated_2d/{cam.name}")
             rec.reset_time()
@@ -575,6 +583,7 @@ class _Context:
             self.files.path("invert/result.json").exists() else None
         logs = _log_params(res)
         best = math.inf
+        losses: list[float] = []
         phases: list[str] = []
         names: list[str] = []
         i = 0
@@ -592,6 +601,7 @@ class _Context:
                 rec.log(paths.bo_loss(ph), rr.SeriesPoints(names=f"log10 chi2 ({ph})",
                                                            marker_sizes=3.0), static=True)
             rec.log(paths.bo_loss(ph), rr.Scalars(math.log10(t["loss"])))
+            losses.append(math.log10(t["loss"]))
             best = min(best, t["loss"])
             rec.log(paths.BO_BEST, rr.Scalars(math.log10(best)))
             for n, v in t["params"].items():
@@ -606,8 +616,10 @@ class _Context:
                 rec.log(paths.bo_parameter(n), rr.Scalars(val))
             self.count("evaluations")
         rec.reset_time()
-        rec.log(paths.BO_BEST, rr.SeriesLines(names="best log10 chi2 so far", widths=2.0),
-                static=True)
+        rec.log(paths.BO_BEST, rr.SeriesLines(names="best log10 chi2 so far", widths=2.0,
+                                              interpolation_mode="StepAfter"), static=True)
+        if losses:
+            rec.log(paths.BO_CONVERGENCE, rr.BarChart(np.asarray(losses)), static=True)
         self.out.parameters, self.out.phases = names, phases
         return None if i else "the journal holds no finished evaluation"
 
@@ -624,15 +636,19 @@ class _Context:
                 r = (np.asarray(fit["observed"], float) -
                      np.asarray(fit[f"simulated_{kind}"], float)) / np.asarray(fit["sigma"], float)
             rp = np.transpose(r, (1, 0, 2))              # (P, F, 3)
+            fin = np.abs(rp[np.isfinite(rp)])
+            hi = float(np.percentile(fin, 99)) if fin.size else 1.0
             rec.log(paths.residual_map(kind),
-                    rr.Tensor(rp, dim_names=["pin", "frame", "axis"]), static=True)
+                    rr.Tensor(rp, dim_names=["pin", "frame", "axis"],
+                              value_range=[-max(hi, 1e-9), max(hi, 1e-9)]), static=True)
             import warnings
 
             with warnings.catch_warnings():   # a pin never seen: NaN, on purpose
                 warnings.simplefilter("ignore", RuntimeWarning)
                 norm = np.sqrt(np.nanmean(rp ** 2, axis=2))
             rec.log(paths.residual_norm_map(kind),
-                    rr.Tensor(norm, dim_names=["pin", "frame"]), static=True)
+                    rr.Tensor(norm, dim_names=["pin", "frame"], value_range=[0, max(hi, 1e-9)]),
+                    static=True)
             self.count("residual_maps", 2)
         return None
 
@@ -640,7 +656,12 @@ class _Context:
     def diagnosis(self) -> str | None:
         d = self.files.json("diagnose/diagnosis.json")
         if d is None:
-            return self.files.reason("diagnose/diagnosis.json")
+            why = self.files.reason("diagnose/diagnosis.json")
+            st = self.files.stage_status("diagnose")
+            self.rec.log(paths.DIAGNOSIS_SUMMARY, self.rr.TextDocument(
+                f"# diagnosis\n\nnot in this run ({st or 'not run'}): {why}",
+                media_type="text/markdown"), static=True)
+            return why
         self.rec.log(paths.DIAGNOSIS_SUMMARY,
                      self.rr.TextDocument(diagnosis_markdown(d), media_type="text/markdown"),
                      static=True)
