@@ -436,7 +436,7 @@ def run(experiment: str | Path, left: str | Path | None = None,
     fdir = out / "fit"
     res_json = out / "result.json"
     key = digest("export", __version__, exp_path, traj, inv_json,
-                 diag_json if diagnose else "no-diagnosis", truth and Path(truth))
+                 diag_json if diagnose else "no-diagnosis")
 
     def do_export() -> None:
         fdir.mkdir(parents=True, exist_ok=True)
@@ -448,11 +448,14 @@ def run(experiment: str | Path, left: str | Path | None = None,
                       wall_s=time.time() - t_run)
     _write_json(res_json, result)
 
-    # ---- report and rerun recording (read only the run folder)
+    # ---- report and rerun recording (read only the run folder). Their keys see the
+    # result without the provenance's wall times, which change with every run.
     files = {"result": str(res_json)}
+    stable = {k: v for k, v in result.items() if k != "provenance"}
+    stable["inputs"] = (result.get("provenance") or {}).get("input_sha256")
     if report:
         html = out / "report.html"
-        key = digest("report", __version__, res_json, calib_json, traj, fdir / "fit.npz")
+        key = digest("report", __version__, stable, calib_json, traj, fdir / "fit.npz")
 
         def do_report() -> None:
             from softscope.report import write_report
@@ -462,7 +465,8 @@ def run(experiment: str | Path, left: str | Path | None = None,
         files["report"] = str(html)
     if rerun:
         rrd = out / "run.rrd"
-        key = digest("rerun", __version__, res_json, calib_json, traj, fdir / "fit.npz")
+        key = digest("rerun", __version__, stable, calib_json, traj, fdir / "fit.npz",
+                     fdir / "surface.npz")
 
         def do_rerun() -> None:
             from softscope.viz.record import save_run
@@ -580,12 +584,24 @@ def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
                            "summary": inv.get("summary")}
     if dia:
         doc["diagnosis"] = dia
-        after = dia.get("final_parameters") or {
-            k: {"value": v, "unit": params.get(k, {}).get("unit", ""),
-                "status": "fitted with the effect"}
-            for k, v in (dia.get("params_after") or {}).items()}
-        for k, v in after.items():
-            params[k] = dict(v) if isinstance(v, dict) else {"value": v}
+        # after the diagnosis: the unknowns refitted with the effects found, and the
+        # effects' own parameters (not the diagnosis's nuisance parameters: registration,
+        # model-error scale, which stay in diagnosis.params_after)
+        after = dia.get("params_after") or {}
+        sig: dict[str, Any] = {}
+        for f in dia.get("found") or []:
+            for k, v in (f.get("values") or {}).items():
+                sig[k] = (f.get("sigma") or {}).get(k)
+                params[k] = {"value": v, "unit": f.get("units", {}).get(k, ""),
+                             "status": f"found: {f.get('effect')}", "sigma": sig[k]}
+        for k in list(params):
+            if k in after and k not in sig:
+                params[k] = {**params[k], "value": after[k],
+                             "base_value": params[k].get("value"),
+                             "status": "refitted with the effects found"
+                             if dia.get("found") else params[k].get("status"),
+                             "sigma": (dia.get("sigma_after") or {}).get(k,
+                                                                       params[k].get("sigma"))}
     doc["parameters"] = params
     tp = _truth_params(truth)
     if tp:

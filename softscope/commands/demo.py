@@ -56,13 +56,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def make_recording(out: str | Path, effect: str = "gravity", seed: int = 0,
                    budget: int = DEMO_BUDGET, progress: Any = None, info: Any = None, *,
                    scene_set: dict[str, Any] | None = None, inversion: dict[str, Any] | None
-                   = None, supersample: int = 3, mp4: bool = True) -> Path:
+                   = None, diagnosis: dict[str, Any] | None = None, supersample: int = 3,
+                   mp4: bool = True) -> Path:
     """Render the demo recording into ``out`` (reused when it exists with the same
     settings) and return its experiment file.
 
     ``scene_set`` overrides scene fields (as ``softscope synth --set``; default
     :data:`DEMO_SET`), ``inversion`` adds to the experiment file's ``[inversion]`` table
-    (e.g. ``{"mesh": [20, 3, 2], "levels": 8}`` for a quick test run)."""
+    (e.g. ``{"mesh": [20, 3, 2], "levels": 8}`` for a quick test run), ``diagnosis`` to
+    its ``[diagnosis]`` table."""
     import tomllib
 
     import tomli_w
@@ -74,7 +76,9 @@ def make_recording(out: str | Path, effect: str = "gravity", seed: int = 0,
     effects = parse_effects([effect])
     scene_set = dict(DEMO_SET if scene_set is None else scene_set)
     inv = {"budget": int(budget), "workers": 2, "seed": 0, "levels": 16, **(inversion or {})}
+    dia = {"enabled": True, "alpha": 0.01, **(diagnosis or {})}
     settings = {"effects": effects, "seed": seed, "set": scene_set, "inversion": inv,
+                "diagnosis": dia,
                 "supersample": supersample, "mp4": mp4, "format": 2}
     stamp = out / "demo_settings.json"
     exp = out / "experiment.toml"
@@ -98,7 +102,7 @@ def make_recording(out: str | Path, effect: str = "gravity", seed: int = 0,
                                                 unit="frame")) if progress else None)
     doc = tomllib.loads(exp.read_text())
     doc["inversion"] = inv
-    doc["diagnosis"] = {"enabled": True, "alpha": 0.01}
+    doc["diagnosis"] = dia
     exp.write_text("# the demo's experiment file (written by softscope demo from data_synth's)\n"
                    + tomli_w.dumps(doc))
     stamp.write_text(json.dumps(settings))
@@ -114,7 +118,7 @@ def main(out: str | Path = "softscope-demo", effect: str = "gravity", seed: int 
     """Run the demo; returns the run's result (``result.json``) with the wall times.
 
     ``recording``: keyword arguments of :func:`make_recording` (scene_set, inversion,
-    supersample, mp4)."""
+    diagnosis, supersample, mp4)."""
     from softscope.pipeline import run
 
     if workers < 1:

@@ -1,0 +1,248 @@
+"""softscope run: every stage on a rendered recording, the cache (a rerun redoes only what
+changed), kill -9 during the inversion then the same command (resumes, zero repeated
+simulations), and the product's answers to bad input (one line naming the file or field,
+exit code 2)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import _run_fixture
+from softscope.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    return _run_fixture.run_dir(tmp_path_factory)
+
+
+def _copy(run_dir: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "run"
+    shutil.copytree(run_dir, dst)
+    return dst
+
+
+def _pipeline(out: Path, **kw):
+    from softscope.pipeline import run
+
+    data = out.parent / "data" if (out.parent / "data").exists() else \
+        Path(json.loads((out / "run.json").read_text())["inputs"]["experiment"]).parent
+    return run(data / "experiment.toml", out=out, truth=data / "truth.json",
+               **{**_run_fixture.RUN_OPTIONS, **kw})
+
+
+# --------------------------------------------------------------------------- the run
+def test_every_stage_ran_and_wrote_its_outputs(run_dir):
+    man = json.loads((run_dir / "run.json").read_text())
+    for s in ("calibrate", "track", "invert", "diagnose", "export", "report", "rerun"):
+        rec = man["stages"][s]
+        assert rec["status"] == "done", (s, rec)
+        assert len(rec["key"]) == 64
+        for rel in rec["outputs"]:
+            assert (run_dir / rel).stat().st_size > 0, rel
+    res = json.loads((run_dir / "result.json").read_text())
+    assert {"parameters", "base_fit", "diagnosis", "provenance", "summary"} <= set(res)
+    assert set(res["provenance"]["input_sha256"]) >= {"experiment", "left", "right"}
+    assert "E_b" in res["parameters"] and "E_a" in res["parameters"]
+    # exports: OpenCV YAML and aniposelib TOML of the calibration, the fitted mesh
+    import meshio
+
+    from calibration.group import CameraGroup
+
+    for f in ("stereo.yml", "calibration.toml"):
+        g = CameraGroup.load(run_dir / "calibrate" / f)
+        assert len(g.cameras) == 2
+    m = meshio.read(run_dir / "fit" / "mesh_final.vtu")
+    assert m.points.shape[1] == 3 and len(m.cells) >= 1
+    assert "gravity" in res["diagnosis"]["message"]   # the concealed effect, named
+
+
+def test_the_python_api_reopens_a_run(run_dir):
+    import softscope
+
+    r = softscope.load_run(run_dir)
+    assert r.parameters == json.loads((run_dir / "result.json").read_text())["parameters"]
+    assert "E_b" in r.summary() and "diagnosis" in r.summary()
+
+
+def test_a_second_run_reuses_every_stage(run_dir, tmp_path):
+    out = _copy(run_dir, tmp_path)
+    res = _pipeline(out)
+    assert [k for k, rec in res.stages.items() if not rec.get("cached")] == []
+
+
+def test_a_changed_option_redoes_only_what_depends_on_it(run_dir, tmp_path):
+    out = _copy(run_dir, tmp_path)
+    res = _pipeline(out, alpha=0.05)
+    st = res.stages
+    assert st["calibrate"]["cached"] and st["track"]["cached"] and st["invert"]["cached"]
+    assert not st["diagnose"]["cached"]
+    assert res.diagnosis["alpha"] == 0.05
+
+
+def test_kill_minus_nine_during_the_inversion_then_the_same_command(run_dir, tmp_path):
+    """The run is killed with SIGKILL while simulations are running; the same command then
+    continues: no completed simulation is run again, the run finishes."""
+    out = _copy(run_dir, tmp_path)
+    for d in ("invert", "diagnose", "fit"):
+        shutil.rmtree(out / d, ignore_errors=True)
+    exp = json.loads((out / "run.json").read_text())["inputs"]["experiment"]
+    opts = dict(_run_fixture.RUN_OPTIONS, budget=40)
+    cmd = [sys.executable, "-m", "softscope", "run", "--experiment", exp, "--out", str(out),
+           "--budget", str(opts["budget"]), "--workers", "1", "--no-diagnose", "--no-report",
+           "--no-rerun", "-q"]
+    journal = out / "invert" / "journal.sqlite"
+
+    def n_done() -> int:
+        try:
+            with sqlite3.connect(journal, timeout=1) as db:
+                return db.execute("SELECT COUNT(*) FROM trials WHERE status != 'pending'"
+                                  ).fetchone()[0]
+        except sqlite3.Error:
+            return 0
+
+    child = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 240
+        while n_done() < 8 and time.time() < deadline and child.poll() is None:
+            time.sleep(0.05)
+        assert child.poll() is None, child.stderr.read().decode()[-2000:]
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    man = json.loads((out / "run.json").read_text())
+    assert man["stages"]["invert"]["status"] == "running"   # killed: no chance to say more
+    from inversion import Journal
+
+    with Journal(str(journal)) as j:
+        before = [t for t in j.load() if t.status != "pending"]
+    assert 8 <= len(before) < opts["budget"]
+    done_before = {tuple(np.round(t.z, 12)) for t in before}
+
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with Journal(str(journal)) as j:
+        after = [t for t in j.load() if t.status != "pending"]
+    keys = [tuple(np.round(t.z, 12)) for t in after]
+    assert done_before <= set(keys)
+    res = json.loads((out / "invert" / "result.json").read_text())
+    assert res["resumed"] is True
+    # zero repeated simulations: each completed trial is in the journal once
+    assert len([t for t in after if tuple(np.round(t.z, 12)) in done_before]) == len(before)
+    assert json.loads((out / "run.json").read_text())["stages"]["invert"]["status"] == "done"
+
+
+# --------------------------------------------------------------------------- bad input
+def _err(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def _data(run_dir: Path) -> Path:
+    return Path(json.loads((run_dir / "run.json").read_text())["inputs"]["experiment"]).parent
+
+
+def test_missing_inputs_are_named(run_dir, tmp_path, capsys):
+    data = _data(run_dir)
+    exp = str(data / "experiment.toml")
+    out = str(tmp_path / "o")
+    assert main(["run", "--experiment", exp, "--left", str(tmp_path / "nope.mp4"),
+                 "--out", out]) == 2
+    assert "nope.mp4" in _err(capsys)
+    assert main(["run", "--experiment", str(tmp_path / "missing.toml"), "--out", out]) == 2
+    assert "missing.toml" in _err(capsys)
+    assert main(["run", "--experiment", exp, "--calib", str(tmp_path / "c.json"),
+                 "--out", out]) == 2
+    assert "c.json" in _err(capsys)
+    assert main(["run", "--experiment", exp, "--out", out, "--redo", "everything"]) == 2
+    assert "everything" in _err(capsys)
+    assert main(["run", "--experiment", exp, "--out", out, "--alpha", "0.7"]) == 2
+    assert "alpha" in _err(capsys)
+
+
+def test_an_output_folder_that_cannot_be_written(run_dir, tmp_path, capsys):
+    exp = str(_data(run_dir) / "experiment.toml")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert main(["run", "--experiment", exp, "--out", str(blocker)]) == 2
+    assert "not a folder" in _err(capsys)
+    assert main(["run", "--experiment", exp, "--out", str(blocker / "sub")]) == 2
+    assert "cannot write" in _err(capsys)
+
+
+def test_a_malformed_experiment_file_names_the_field(run_dir, tmp_path, capsys):
+    import tomllib
+
+    import tomli_w
+
+    data = _data(run_dir)
+    doc = tomllib.loads((data / "experiment.toml").read_text())
+    cases = {
+        "typo": lambda d: d["specimen"].update(lenght_mm=1.0),
+        "mistyped": lambda d: d["specimen"].update(width_mm="wide"),
+        "range": lambda d: d["specimen"].update(thickness_mm=-3.0),
+        "missing": lambda d: d.pop("pins"),
+        "alpha": lambda d: d.update(diagnosis={"alpha": 2.0}),
+    }
+    want = {"typo": "specimen.lenght_mm", "mistyped": "specimen.width_mm",
+            "range": "specimen.thickness_mm", "missing": "pins", "alpha": "diagnosis.alpha"}
+    for name, edit in cases.items():
+        d = json.loads(json.dumps(doc))
+        edit(d)
+        f = data.parent / f"bad_{name}.toml"   # next to the data: its relative paths resolve
+        f.write_text(tomli_w.dumps(d))
+        try:
+            assert main(["run", "--experiment", str(f), "--out", str(tmp_path / name)]) == 2
+            msg = _err(capsys)
+            assert f.name in msg and want[name] in msg, msg
+        finally:
+            f.unlink()
+
+
+@pytest.mark.parametrize("row,what", [("0.1,nan", "finite"), ("-1,0", ">= 0"),
+                                      ("0.2,abc", "numbers")])
+def test_a_bad_load_history_csv_names_the_line(tmp_path, row, what):
+    from softscope.commands.init import write_template
+    from softscope.errors import InputError
+    from softscope.experiment import load_experiment
+
+    exp = write_template(tmp_path / "exp.toml")
+    text = exp.read_text().replace("times_s = [0.0, 0.5, 1.0, 1.5, 2.0]\n", "").replace(
+        "lift_mm = [0.0, 10.0, 20.0, 10.0, 0.0]\n", "").replace('# csv = "load.csv"',
+                                                                'csv = "load.csv"')
+    exp.write_text(text)
+    (tmp_path / "load.csv").write_text(f"time_s,lift_mm\n0,0\n{row}\n")
+    with pytest.raises(InputError) as e:
+        load_experiment(exp)
+    assert "load.csv: line 3" in str(e.value) and what in str(e.value)
+    (tmp_path / "load.csv").write_text("time_s,lift_mm\n0,0\n0.5,10\n1.0,0\n")
+    assert load_experiment(exp).load.lift_mm == [0.0, 10.0, 0.0]
+
+
+def test_init_writes_a_template_that_loads(tmp_path, capsys):
+    from softscope.experiment import load_experiment
+
+    f = tmp_path / "exp.toml"
+    assert main(["init", "--out", str(f)]) == 0
+    e = load_experiment(f)
+    assert len(e.pins.material_mm) == 19 and e.inversion.budget == 150
+    capsys.readouterr()
+    assert main(["init", "--out", str(f)]) == 2
+    assert "--force" in _err(capsys)
