@@ -380,6 +380,8 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     t0 = time.perf_counter()
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if not 0 < alpha < 0.5:
+        raise InputError(f"--alpha (false-alarm rate) must be in (0, 0.5), got {alpha}")
     exp_path, obs_path, fit_path, out = Path(experiment), Path(observed), Path(fit), Path(out)
     exp = load_experiment(exp_path)
     space = exp.space()
