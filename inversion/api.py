@@ -17,7 +17,7 @@ import numpy as np
 from softscope.errors import ComputationError, InputError
 
 from .executors import make_executor
-from .identifiability import SCAN_FRACTIONS, IdentifiabilityReport, analyze
+from .identifiability import SCAN_FRACTIONS, IdentifiabilityReport, analyze, model_check
 from .observations import Observations, PredictionError
 from .optimizer import BayesOptimizer
 from .polish import (central_difference_jacobian, finite_difference_jacobian,
@@ -179,6 +179,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
              good_fit: float | None = None, stall_window: int = 8,
              identify: bool = True, scan: bool = True,
              rel_step: float = 1e-6, callback: Callable[[Progress], None] | None = None,
+             check: Callable[[Mapping[str, Any]], Any] | None = None,
+             check_label: str = "the check model",
              **optimizer_options: Any) -> InversionResult:
     """Fit ``space``'s parameters of ``simulate`` to ``observations``.
 
@@ -230,6 +232,11 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         Finite-difference step as a fraction of each search range.
     callback : callable or None
         Called with a :class:`Progress` after every told simulation.
+    check, check_label : callable or None, str
+        A more accurate forward model (e.g. the FE model on a refined mesh), run once
+        in this process at the optimum: its shift of the optimum is added to the
+        identified parameters' sigmas as a model-error term
+        (:func:`~inversion.identifiability.model_check`). Not counted in ``budget``.
     **optimizer_options
         Passed to :class:`~inversion.optimizer.BayesOptimizer` (``temperature``, ``kappa``,
         ``design``, ``n_estimators``, ...).
@@ -359,6 +366,14 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                                  scan=scan_chi2 if scan else None, trials=lambda: opt.trials,
                                  scan_budget=max(budget - sum(
                                      1 for t in opt.trials if t.phase != "scan"), 0))
+                if check is not None:
+                    try:
+                        r_chk = obs.residuals(check(space.from_search(z_best)))
+                    except Exception as e:  # noqa: BLE001 - reported, never fatal
+                        message += f"; model check failed: {type(e).__name__}: {e}"
+                    else:
+                        report = model_check(report, space, active, jac, r_best, r_chk,
+                                             check_label)
         trials = tuple(opt.trials)
         best_tid = next((t.trial_id for t in trials if np.asarray(t.z).tobytes()
                          == np.asarray(z_best).tobytes() and t.status == "ok"), best.trial_id)

@@ -34,7 +34,7 @@ from .space import Space
 from .trials import Trial
 
 __all__ = ["ParameterEstimate", "FlatDirection", "Combination", "Equivalence",
-           "IdentifiabilityReport", "analyze", "STATUSES"]
+           "IdentifiabilityReport", "analyze", "model_check", "STATUSES"]
 
 STATUSES = ("identified", "lower bound", "upper bound", "not identifiable", "not assessed",
             "discrete")
@@ -144,6 +144,7 @@ class Combination:
     sigma_z: float      # 1 sigma of the combination in search coordinates
     log: bool           # ratio/product (multiplicative sigma) or sum/difference
     unit: str = ""
+    coefficients: tuple[float, ...] = ()  # in the report's (active) search coordinates
 
     def text(self) -> str:
         if self.log:
@@ -506,20 +507,25 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
                         if sign < 0:
                             num, den = (pa, pb) if va >= vb else (pb, pa)
                             val = max(va, vb) / min(va, vb)
-                            combos.append(Combination(f"{num.name}/{den.name}", val, sz, True))
+                            combos.append(Combination(f"{num.name}/{den.name}", val, sz, True,
+                                                      coefficients=tuple(
+                                                          c if num is pa else -c)))
                         else:
-                            combos.append(Combination(f"{pa.name}*{pb.name}", va * vb, sz, True))
+                            combos.append(Combination(f"{pa.name}*{pb.name}", va * vb, sz, True,
+                                                      coefficients=tuple(c)))
                     elif not la and not lb and pa.unit == pb.unit:
                         if sign < 0:
                             first, second = (pa, pb) if va >= vb else (pb, pa)
                             combos.append(Combination(f"{first.name} - {second.name}",
-                                                      abs(va - vb), sz, False, pa.unit))
+                                                      abs(va - vb), sz, False, pa.unit,
+                                                      tuple(c if first is pa else -c)))
                         else:
                             combos.append(Combination(f"{pa.name} + {pb.name}", va + vb, sz,
-                                                      False, pa.unit))
+                                                      False, pa.unit, tuple(c)))
                     else:
                         lab = f"{labels[a]} {'-' if sign < 0 else '+'} {labels[b]}"
-                        combos.append(Combination(lab, float(za[a] + sign * za[b]), sz, False))
+                        combos.append(Combination(lab, float(za[a] + sign * za[b]), sz, False,
+                                                  coefficients=tuple(c)))
     for name, est in list(estimates.items()):
         if est.status == "not identifiable":
             rel = [c.text() for c in combos if name in c.label.replace("*", " ").replace("/", " ")
@@ -571,3 +577,65 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
         equivalences=tuple(eqs), chi2=chi2, dof=dof, singular_values=tuple(float(x) for x in s),
         coordinates=tuple(labels), covariance_z=cov, delta_chi2=delta, notes=tuple(notes),
         space=space)
+
+
+def model_check(report: IdentifiabilityReport, space: Space, active: Sequence[int],
+                jacobian: np.ndarray, residuals: np.ndarray, residuals_check: np.ndarray,
+                label: str = "a finer model") -> IdentifiabilityReport:
+    """Add a model-error term from a second, more accurate model evaluated at the optimum.
+
+    ``residuals_check`` are the weighted residuals of the check model (e.g. the FE model on
+    a refined mesh) at the same parameters. To first order the check model's optimum lies
+    at ``dz = -(J^T J)^+ J^T (r_check - r)`` (the pseudo-inverse on the measured, stiff
+    directions only): the shift the discretisation error causes. Every identified
+    parameter's and combination's sigma becomes ``hypot(sigma, |dz|)`` (the shift counted as
+    one sigma of systematic error); one whose shift exceeds twice its statistical sigma is
+    noted as model-limited. Flat and bounded parameters keep their status.
+
+    Returns a new report (the input is unchanged); its notes name the check and its chi2.
+    """
+    J = np.asarray(jacobian, dtype=float)
+    dr = np.asarray(residuals_check, dtype=float) - np.asarray(residuals, dtype=float)
+    scale = max(1.0, report.reduced_chi2) if report.dof > 0 else 1.0
+    cov = np.asarray(report.covariance_z, dtype=float) / scale   # (J^T J)^+ on stiff dirs
+    dz = -cov @ (J.T @ dr)
+    chi2_check = float(np.sum(np.asarray(residuals_check, dtype=float) ** 2))
+    names = [space.parameters[i].name for i in active]
+    estimates = dict(report.estimates)
+    limited = []
+    for j, n in enumerate(names):
+        e = estimates.get(n)
+        if e is None or e.status != "identified" or e.sigma_z is None:
+            continue
+        sz = float(math.hypot(e.sigma_z, dz[j]))
+        d = abs(float(dz[j]))
+        if e.log:
+            f = 10**sz
+            new = dict(sigma_z=sz, sigma=e.value * math.log(10) * sz, factor=f,
+                       interval=(e.value / f, e.value * f))
+            shown = f"x/ {10**d:.4g}"
+        else:
+            new = dict(sigma_z=sz, sigma=sz, interval=(e.value - sz, e.value + sz))
+            shown = f"{_fmt(d)}{(' ' + e.unit) if e.unit else ''}"
+        ratio = d / e.sigma_z if e.sigma_z > 0 else math.inf
+        note = f"sigma includes the model error: {label} moves it by {shown}"
+        if ratio > 2.0:
+            note += f" ({ratio:.3g} statistical sigma: model-limited)"
+            limited.append(n)
+        estimates[n] = ParameterEstimate(**{**e.to_dict(), **new,
+                                            "note": "; ".join(x for x in (e.note, note) if x)})
+    combos = []
+    for c in report.combinations:
+        if len(c.coefficients) == len(dz):
+            d = float(np.dot(c.coefficients, dz))
+            c = Combination(c.label, c.value, float(math.hypot(c.sigma_z, d)), c.log, c.unit,
+                            c.coefficients)
+        combos.append(c)
+    note = (f"model check: {label} at the optimum gives chi2 {chi2_check:.4g} (this model "
+            f"{report.chi2:.4g}); its shift of the optimum is counted in the sigmas")
+    if limited:
+        note += "; model-limited (the shift exceeds 2 statistical sigma): " + ", ".join(limited)
+    from dataclasses import replace
+
+    return replace(report, estimates=estimates, combinations=tuple(combos),
+                   notes=tuple(report.notes) + (note,))

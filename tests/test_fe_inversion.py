@@ -199,7 +199,8 @@ def test_case4_noisy_data_from_a_finer_mesh():
                          s_pins),
         ObservationBlock("force", truth["force"] + rng.normal(0, s_force, 3), s_force)])
     res = optimize(_model(mesh=(20, 6, 4)), Space(MODULI + BOX), obs, budget=150,
-                   batch_size=10, n_workers=2, seed=0)
+                   batch_size=10, n_workers=2, seed=0, check=_model(mesh=(30, 9, 6)),
+                   check_label="the 30 x 9 x 6 mesh")
     rep = res.identifiability
     assert 1.0 < rep.reduced_chi2 < 3.0
     for n in ("E_b", "E_a"):
@@ -209,7 +210,11 @@ def test_case4_noisy_data_from_a_finer_mesh():
         assert lo < e.value < hi, (n, e.value, e.factor)
     assert res.status["W"] == "not identifiable"
     edge = [c for c in rep.combinations if c.label == "C - W"]
-    assert edge and abs(edge[0].value - 30.0) < 1.25 and edge[0].sigma_z < 1.0
+    assert edge and abs(edge[0].value - 30.0) < 1.25
+    # the model check (one simulation on a mesh between the inversion's and the truth's)
+    # counts the discretisation shift in the sigmas: the edge's interval now holds the truth
+    assert any(n.startswith("model check: the 30 x 9 x 6 mesh") for n in rep.notes)
+    assert abs(edge[0].value - 30.0) < 2.0 * edge[0].sigma_z < 2.0, edge[0]
 
 
 # --------------------------------------------------------------------------- softscope invert
@@ -382,3 +387,35 @@ def test_a_scan_point_that_fits_better_is_reported_as_not_converged():
     # a point a hair lower (round-off, a converged minimum's neighbourhood) is not a miss
     res = InversionResult(trials=(polished, close), **kw)
     assert res.better_trial() is None and "not converged" not in res.summary()
+
+
+class _Line:
+    """m(a, b) = a + b t (+ offset): a linear model, so the first-order shift is exact."""
+
+    def __init__(self, offset=0.0):
+        self.t = np.linspace(0.0, 1.0, 20)
+        self.offset = offset
+
+    def __call__(self, params):
+        return params["a"] + params["b"] * self.t + self.offset * self.t ** 2
+
+
+def test_model_check_counts_the_finer_models_shift_in_the_sigmas():
+    sp = Space([Real("a", -5.0, 5.0), Real("b", -5.0, 5.0)])
+    coarse, fine = _Line(), _Line(offset=0.3)   # the "finer model" bends the line a little
+    y = fine({"a": 1.0, "b": 2.0})
+    obs = Observations.single(y, 0.01)
+    plain = optimize(coarse, sp, obs, budget=60, batch_size=5, executor="serial", seed=0)
+    res = optimize(coarse, sp, obs, budget=60, batch_size=5, executor="serial", seed=0,
+                   check=fine, check_label="the fine line")
+    # the coarse model's least-squares optimum and the fine one's differ by the shift
+    A = np.stack([np.ones_like(coarse.t), coarse.t], axis=1)
+    opt_coarse = np.linalg.lstsq(A, y, rcond=None)[0]
+    shift = np.array([1.0, 2.0]) - opt_coarse
+    for k, n in enumerate(("a", "b")):
+        e0, e = plain.identifiability.estimates[n], res.identifiability.estimates[n]
+        assert e.value == pytest.approx(opt_coarse[k], abs=1e-6)
+        assert e.sigma_z == pytest.approx(np.hypot(e0.sigma_z, shift[k]), rel=1e-3)
+        assert "the fine line moves it by" in e.note and "model-limited" in e.note
+    assert any(n.startswith("model check: the fine line") for n in res.identifiability.notes)
+    assert "model-limited" in res.summary()

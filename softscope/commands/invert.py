@@ -76,6 +76,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="FE cells along x, y, z (default: about 2.5 mm along x)")
     p.add_argument("--levels", type=int, default=32, metavar="N",
                    help="lift levels solved, interpolated to the frames (default 32)")
+    p.add_argument("--check-mesh", metavar="NX,NY,NZ",
+                   help="after the fit, run the model once on this (finer) mesh at the "
+                   "optimum and count its shift of the parameters in their sigmas "
+                   "(a discretisation-error term)")
     p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
                    help="how a cell partly inside the inclusion mixes the two moduli "
                    "(default: the FE model's, geometric)")
@@ -236,7 +240,7 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _mesh(text: str | None) -> tuple[int, int, int] | None:
+def _mesh(text: str | None, option: str = "--mesh") -> tuple[int, int, int] | None:
     if not text:
         return None
     try:
@@ -244,7 +248,7 @@ def _mesh(text: str | None) -> tuple[int, int, int] | None:
         if len(m) != 3 or min(m) < 1:
             raise ValueError
     except ValueError:
-        raise InputError(f"--mesh {text!r}: expected three positive integers NX,NY,NZ") \
+        raise InputError(f"{option} {text!r}: expected three positive integers NX,NY,NZ") \
             from None
     return m  # type: ignore[return-value]
 
@@ -256,7 +260,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            mesh: tuple[int, int, int] | None = None, levels: int = 32,
            sigma_mm: float | None = None, force_sigma_n: float | None = None,
            timeout: float | None = None, progress: Any = None,
-           blend: str | None = None) -> dict[str, Any]:
+           blend: str | None = None,
+           check_mesh: tuple[int, int, int] | None = None) -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
@@ -313,6 +318,15 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
 
         problem = dataclasses.replace(problem, blend=blend)
     model = ForwardModel(problem)
+    check = None
+    if check_mesh is not None:
+        cp = exp.to_problem(mesh=check_mesh, levels=levels)
+        if cp.mesh == problem.mesh:
+            raise InputError(f"--check-mesh {','.join(map(str, check_mesh))} is the "
+                             "inversion's own mesh: give a finer one")
+        import dataclasses
+
+        check = ForwardModel(dataclasses.replace(cp, blend=problem.blend))
     space = exp.space()
     executor: Any
     if scheduler:
@@ -322,7 +336,9 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     t0 = time.time()
     res = optimize(model, space, obs, budget=budget, batch_size=batch, executor=executor,
                    n_workers=None if scheduler or workers == 1 else workers, timeout=timeout,
-                   journal=str(journal), seed=seed, callback=progress)
+                   journal=str(journal), seed=seed, callback=progress, check=check,
+                   check_label=None if check is None else
+                   f"the {'x'.join(map(str, check.problem.mesh))} mesh")
     wall = time.time() - t0
     rep = res.identifiability
     params = {}
@@ -355,6 +371,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         "model": {"mesh": list(problem.mesh), "levels": levels,
                   "material": problem.material, "inclusion": problem.inclusion,
                   "blend": problem.blend,
+                  "check_mesh": None if check is None else list(check.problem.mesh),
                   "defaults": dict(problem.defaults)},
         "executor": scheduler or (f"{workers} local processes" if workers > 1
                                   else "in-process"),
@@ -406,7 +423,8 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
                      budget=args.budget, batch=args.batch, seed=args.seed,
                      mesh=_mesh(args.mesh), levels=args.levels, sigma_mm=args.sigma_mm,
                      force_sigma_n=args.force_sigma_n, timeout=args.timeout,
-                     progress=on_progress, blend=args.blend)
+                     progress=on_progress, blend=args.blend,
+                     check_mesh=_mesh(args.check_mesh, "--check-mesh"))
     finally:
         bar.close()
     text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
