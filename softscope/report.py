@@ -364,8 +364,9 @@ def _summary(doc, files, run, result, inv, diag) -> None:
     params = (result or {}).get("parameters") or (inv or {}).get("parameters")
     if params:
         doc.raw("<p>" + "; ".join(
-            f"<b>{html.escape(n)}</b> = {esc(p.get('value'))} {html.escape(p.get('unit') or '')}"
-            f" ({html.escape(str(p.get('status', '')))})" for n, p in params.items()) + "</p>")
+            f"<b>{html.escape(n)}</b> = "
+            + f"{esc(p.get('value'))} {html.escape(p.get('unit') or '')}".strip()
+            + f" ({html.escape(str(p.get('status', '')))})" for n, p in params.items()) + "</p>")
     combos = (result or {}).get("combinations") or (inv or {}).get("combinations") or []
     for c in combos:
         doc.p(f"measured: {c.get('text') or c.get('label')}")

@@ -212,3 +212,22 @@ def test_grpc_url():
     assert grpc_url("9877") == "rerun+http://127.0.0.1:9877/proxy"
     assert grpc_url("10.0.0.5:9000") == "rerun+http://10.0.0.5:9000/proxy"
     assert grpc_url("rerun+http://h:1/proxy") == "rerun+http://h:1/proxy"
+
+
+def test_log_run_without_a_recording_keeps_the_data_until_saved(run, tmp_path):
+    """``log_run(dir)`` with no active recording returns one holding the data; saving it
+    later writes everything that was logged."""
+    import rerun as rr
+
+    from softscope.viz import log_run
+
+    assert rr.get_data_recording() is None
+    logged = log_run(run, options=LogOptions(video=False, calibration_views=0))
+    out = tmp_path / "later.rrd"
+    logged.recording.save(out)
+    logged.recording.flush()
+    logged.recording.disconnect()
+    ents = read_rrd(out)
+    F = np.load(run / "track" / "trajectories.npz")["X"].shape[0]
+    assert frames(ents[paths.OBSERVED_PINS]) == list(range(F))
+    assert paths.DIAGNOSIS_SUMMARY in ents

@@ -79,6 +79,9 @@ class Logged:
     parameters: list[str] = field(default_factory=list)
     phases: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    #: the recording logged to (the one created when ``log_run`` was given none and no
+    #: recording was active: rerun keeps its data until a sink is set, e.g. ``.save(path)``)
+    recording: Any = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {"run_dir": str(self.run_dir), "stages": self.stages, "skipped": self.skipped,
@@ -246,8 +249,9 @@ def log_run(run_dir: str | Path, recording: Any | None = None, *,
     ----------
     run_dir : a softscope run directory (complete or partial).
     recording : a ``rerun.RecordingStream`` (with its sink set: file, viewer, ...); ``None``
-        uses the active global/thread-local recording (``rr.init``), or creates an
-        in-memory one (returned in ``Logged.notes`` only as a note).
+        uses the active global/thread-local recording (``rr.init``), or creates one, returned
+        as ``Logged.recording``, that holds the data until a sink is set
+        (``logged.recording.save("run.rrd")``, ``.spawn()``, ...).
     options : :class:`LogOptions`.
     progress : optional ``callable(str)`` for status lines.
 
@@ -265,7 +269,7 @@ def log_run(run_dir: str | Path, recording: Any | None = None, *,
         rec = rr.get_data_recording()
         if rec is None:
             rec = rr.RecordingStream(paths.APP_ID)
-    out = Logged(files.dir)
+    out = Logged(files.dir, recording=rec)
     say = progress or (lambda s: None)
     rec.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
