@@ -182,7 +182,7 @@ def run(experiment: str | Path, left: str | Path | None = None,
         mesh: Sequence[int] | None = None, levels: int | None = None,
         diagnose: bool | None = None, alpha: float | None = None,
         exclude: Sequence[str] | None = None, report: bool = True, rerun: bool = True,
-        redo: Sequence[str] = (), truth: str | Path | None = None,
+        redo: Sequence[str] = (), truth: str | Path | None = None, truncate: bool = False,
         info: Callable[[str], None] | None = None, progress: Any = None) -> RunResult:
     """Run the whole pipeline (see the module docstring) and return a :class:`RunResult`.
 
@@ -201,6 +201,7 @@ def run(experiment: str | Path, left: str | Path | None = None,
     report, rerun : write ``report.html`` / ``run.rrd`` at the end.
     redo : stages to run again even when cached (``"all"`` for every one).
     truth : a data_synth ``truth.json``: the result is then compared with the truth.
+    truncate : videos of different lengths: pair the first min(n) frames (default: refuse).
     info : callable receiving one status line per stage.
     progress : ``progress(iterable=None, total=None, desc=, unit=)`` returning a tqdm-like
         bar (the CLI's); None: silent.
@@ -356,12 +357,13 @@ def run(experiment: str | Path, left: str | Path | None = None,
     # ---- track
     tdir = out / "track"
     traj = tdir / "trajectories.csv"
-    key = digest("track", __version__, exp_path, left, right, calib_json)
+    key = digest("track", __version__, exp_path, left, right, calib_json, truncate)
 
     def do_track() -> None:
         from tracking.pipeline import track_files
 
-        res = track_files(left, right, calib_json, exp_path, progress=wrap("track", "frame"))
+        res = track_files(left, right, calib_json, exp_path, truncate=truncate,
+                          progress=wrap("track", "frame"))
         res.write(tdir)
         s = res.summary()
         for m in res.messages:
@@ -418,14 +420,9 @@ def run(experiment: str | Path, left: str | Path | None = None,
         def do_diagnose() -> None:
             from softscope.commands.diagnose import diagnose_files
 
-            kw: dict[str, Any] = dict(alpha=alpha, exclude=exclude, workers=workers,
-                                      force=force, scheduler=scheduler,
-                                      progress=lambda s: say(f"[diagnose] {s}"))
-            import inspect
-
-            if "calib" in inspect.signature(diagnose_files).parameters:
-                kw["calib"] = calib_json
-            diagnose_files(exp_path, traj, inv_json, ddir, **kw)
+            diagnose_files(exp_path, traj, inv_json, ddir, alpha=alpha, exclude=exclude,
+                           workers=workers, force=force, scheduler=scheduler, calib=calib_json,
+                           progress=lambda s: say(f"[diagnose] {s}"))
         stage("diagnose", key, [diag_json, ddir / "fit.npz"], do_diagnose,
               f"testing the fit against noise (false-alarm rate {alpha:g})")
     else:

@@ -246,3 +246,38 @@ def test_init_writes_a_template_that_loads(tmp_path, capsys):
     capsys.readouterr()
     assert main(["init", "--out", str(f)]) == 2
     assert "--force" in _err(capsys)
+
+
+def test_bad_videos_are_named_with_the_frame(run_dir, tmp_path, capsys):
+    """Truncated, unreadable, shorter and faster videos: one line naming the file (and the
+    frame where it broke); videos of different lengths are refused unless --truncate."""
+    import cv2
+
+    data = _data(run_dir)
+    exp = str(data / "experiment.toml")
+    src = data / "left.avi"
+    raw = src.read_bytes()
+    (tmp_path / "trunc.avi").write_bytes(raw[: len(raw) // 2])
+    (tmp_path / "garbage.mp4").write_bytes(b"not a video at all")
+    cap = cv2.VideoCapture(str(src))
+    fps, size = cap.get(cv2.CAP_PROP_FPS), (int(cap.get(3)), int(cap.get(4)))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    four = cv2.VideoWriter_fourcc(*"FFV1")
+    for name, rate, fr in (("short.avi", fps, frames[:-3]), ("fast.avi", 2 * fps, frames)):
+        w = cv2.VideoWriter(str(tmp_path / name), four, rate, size)
+        for f in fr:
+            w.write(f)
+        w.release()
+    want = {"trunc.avi": "cannot decode frame", "garbage.mp4": "cannot open",
+            "short.avi": "--truncate", "fast.avi": "fps"}
+    for name, text in want.items():
+        rc = main(["run", "--experiment", exp, "--left", str(tmp_path / name), "--out",
+                   str(tmp_path / ("o_" + name)), "--calib",
+                   str(run_dir / "calibrate" / "calib.json"), "--no-diagnose", "-q"])
+        msg = _err(capsys)
+        assert rc == 2 and name in msg and text in msg, msg

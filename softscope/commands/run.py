@@ -24,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--right", metavar="VIDEO", help="right video or image folder")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="run folder (created; reused as a cache when it exists)")
+    p.add_argument("--truncate", action="store_true", help="videos of different lengths: "
+                   "pair the first min(n) frames (default: refuse)")
     g = p.add_argument_group("calibration (default: the experiment file's [calibration])")
     g.add_argument("--calib", metavar="FILE", help="an existing calibration (softscope JSON, "
                    "OpenCV YAML, aniposelib TOML)")
@@ -64,6 +66,7 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
         seed=args.seed, mesh=_mesh(args.mesh), levels=args.levels,
         diagnose=False if args.no_diagnose else None, alpha=args.alpha, exclude=args.exclude,
         report=not args.no_report, rerun=not args.no_rerun, redo=args.redo, truth=args.truth,
+        truncate=args.truncate,
         info=ctx.info, progress=ctx.progress)
     text = res.summary() + "\n" + "\n".join(f"wrote {v}" for v in res.files.values())
     ctx.emit({"out": str(res.out), "files": res.files, "parameters": res.parameters,
