@@ -231,3 +231,16 @@ def test_log_run_without_a_recording_keeps_the_data_until_saved(run, tmp_path):
     F = np.load(run / "track" / "trajectories.npz")["X"].shape[0]
     assert frames(ents[paths.OBSERVED_PINS]) == list(range(F))
     assert paths.DIAGNOSIS_SUMMARY in ents
+
+
+def test_connect_to_no_viewer_is_one_clear_line(tmp_path, capsys):
+    """No viewer listening: exit 2 naming the address (rerun gives up after ~10 s)."""
+    import socket
+
+    with socket.socket() as s:         # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    (tmp_path / "run").mkdir()
+    assert main(["view", str(tmp_path / "run"), "--connect", str(port), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert f"--connect rerun+http://127.0.0.1:{port}/proxy: no rerun viewer answered" in err

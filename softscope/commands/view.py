@@ -120,8 +120,17 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
         where.append(grpc_url(args.connect))
     ctx.info(f"logging {run_dir} to {', '.join(where)}")
     logged = log_run(run_dir, rec, options=opts, progress=ctx.detail)
-    rec.flush()
-    rec.disconnect()
+    try:
+        rec.flush()
+        rec.disconnect()
+    except RuntimeError as e:   # the viewer never answered (not running, no display, ...)
+        saved = f" ({save} was written)" if save is not None and save.exists() else ""
+        if args.spawn:
+            raise InputError(f"--spawn: the rerun viewer did not start or answer (no display?)"
+                             f"{saved}; use --save and open the file where there is a "
+                             "display, or --serve-web") from e
+        raise InputError(f"--connect {grpc_url(args.connect)}: no rerun viewer answered"
+                         f"{saved}; start one with 'rerun', or use --save / --serve-web") from e
     result = logged.to_dict()
     result["file"] = None if save is None else str(save)
     lines = [f"logged {len(logged.stages)} stage(s): {', '.join(logged.stages) or 'none'}"]
