@@ -70,15 +70,16 @@ def test_fe_truth_ids_and_camera_frame_accuracy(fe):
     frac, swaps = _ids(res, truth)
     assert frac >= 0.999 and swaps == 0, (frac, swaps)
     # Before registration (the true cameras' world is the specimen frame): the stereo
-    # error alone. Measured 0.069 mm RMS, 0.013 mm median; one pin (13, left camera, in
-    # a shading valley at full lift) is fitted ~1 px off in the frames of full lift and
-    # carries most of the RMS, flagged by its larger covariance.
+    # error alone. Measured 0.031 mm RMS, 0.011 mm median, 0.013 mm at rest (with a plane
+    # background under the pin model it was 0.069 mm: a pin in a shading valley at full
+    # lift was fitted ~1 px off). The grazing pins carry the largest errors and say so
+    # through their covariance.
     e = np.linalg.norm(res.Y - T, axis=-1)
     assert np.isfinite(e).mean() > 0.995
-    assert np.sqrt(np.nanmean(e ** 2)) < 0.09, np.sqrt(np.nanmean(e ** 2))
-    assert np.nanmedian(e) < 0.02, np.nanmedian(e)
+    assert np.sqrt(np.nanmean(e ** 2)) < 0.045, np.sqrt(np.nanmean(e ** 2))
+    assert np.nanmedian(e) < 0.015, np.nanmedian(e)
     rest = np.asarray(truth["lift_mm"]) < 1.0
-    assert np.sqrt(np.nanmean(e[rest] ** 2)) < 0.03
+    assert np.sqrt(np.nanmean(e[rest] ** 2)) < 0.02
     sig = np.sqrt(np.einsum("fpii->fp", res.cov))
     worst = np.nanargmax(np.nanmean(e, 0))
     assert np.nanmean(sig[:, worst]) > 2 * np.nanmedian(sig)   # the bad pin says so
@@ -100,7 +101,7 @@ def test_fe_truth_registration_error_is_the_roll(fe):
     assert abs(rv[0]) < 0.6, rv
     e = np.linalg.norm(res.X - T, axis=-1)
     rms = float(np.sqrt(np.nanmean(e ** 2)))
-    assert rms < 0.16, rms                                    # measured 0.138 mm
+    assert rms < 0.14, rms                                    # measured 0.113 mm
     # the 6 nuisance parameters refined against the state (here: the truth) remove it
     f = res.nuisance_function()
     ok = np.isfinite(res.X[..., 0])

@@ -4,10 +4,11 @@ Two stages, the recipe that gets close to the Cramer-Rao bound:
 
 1. a fast seed detector: a difference of Gaussians (band-pass at the pin's size) in a region
    of interest, local maxima above ``k_sigma`` times the robustly estimated noise;
-2. a model fit per seed: an elliptical disc with a blurred (erf) edge on a constant
-   background, ``I = b + a * erfc(k (rho - 1)) / 2`` with ``rho^2 = d^T A d``, fitted to the
-   raw pixels of a small patch by batched Levenberg-Marquardt (all pins of a frame at once,
-   vectorised numpy). The fit also gives each centre's covariance (``s^2 (J^T J)^-1``).
+2. a model fit per seed: an elliptical disc with a blurred (erf) edge on a quadratic
+   background, ``I = b(x, y) + a * erfc(k dist) / 2`` with ``dist`` the pixel distance to
+   the ellipse ``d^T A d = 1``, fitted to the raw pixels of a small round patch by a robust
+   Levenberg-Marquardt (compiled, one pin at a time). The fit also gives each centre's
+   covariance (``s^2 (J^T J)^-1``).
 
 A projected disc is an ellipse whose centre is the projected pin centre to within
 ~1e-3 px for pins of a few pixels, so no perspective correction is applied.
@@ -176,11 +177,12 @@ def _crop(image: np.ndarray, roi: tuple[int, int, int, int] | None
 
 @njit(cache=True, nogil=True)
 def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
-    """Blurred elliptical disc on a tilted-plane background; fills F (m,) and, if
-    ``want_j``, J (m, 10)."""
+    """Blurred elliptical disc on a quadratic background; fills F (m,) and, if
+    ``want_j``, J (m, 13)."""
     m = X.shape[0]
     cx, cy, A11, A12, A22, aa, bb, lk, gxp, gyp = th[0], th[1], th[2], th[3], th[4], \
         th[5], th[6], th[7], th[8], th[9]
+    qxx, qxy, qyy = th[10], th[11], th[12]
     kap = math.exp(lk)
     half = 0.0
     for i in range(m):
@@ -213,7 +215,7 @@ def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
         inv_n = 1.0 / nrm
         xs = X[i] / half
         ys = Y[i] / half
-        F[i] = bb + aa * S + gxp * xs + gyp * ys
+        F[i] = bb + aa * S + gxp * xs + gyp * ys + qxx * xs * xs + qxy * xs * ys + qyy * ys * ys
         if not want_j:
             continue
         # parameters cx cy A11 A12 A22: dq and (dgx, dgy)
@@ -232,6 +234,9 @@ def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
         J[i, 7] = aa * (-gz * z)
         J[i, 8] = xs
         J[i, 9] = ys
+        J[i, 10] = xs * xs
+        J[i, 11] = xs * ys
+        J[i, 12] = ys * ys
 
 
 @njit(cache=True, nogil=True)
@@ -239,7 +244,7 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
     """Per-pin robust Levenberg-Marquardt of the disc model (the same iteration as the
     Gaussian model's numpy path in :func:`fit_pins`, one pin at a time, compiled)."""
     n, m = Z.shape
-    npar = 10
+    npar = theta.shape[1]
     cov = np.full((n, 2, 2), np.nan)
     cost_out = np.zeros(n)
     wsum = np.zeros(n)
@@ -247,6 +252,7 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
     J = np.empty((m, npar))
     F2 = np.empty(m)
     J2 = np.empty((m, npar))
+    WJ = np.empty((m, npar))
     W = np.ones(m)
     for p in range(n):
         th = theta[p].copy()
@@ -265,17 +271,11 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
             cost = 0.0
             for i in range(m):
                 cost += W[i] * res[i] * res[i]
-            H = np.zeros((npar, npar))
-            g = np.zeros(npar)
             for i in range(m):
                 for a in range(npar):
-                    wj = W[i] * J[i, a]
-                    g[a] += wj * res[i]
-                    for b in range(a, npar):
-                        H[a, b] += wj * J[i, b]
-            for a in range(npar):
-                for b in range(a):
-                    H[a, b] = H[b, a]
+                    WJ[i, a] = W[i] * J[i, a]
+            H = np.dot(WJ.T, J)       # one small BLAS product per iteration
+            g = np.dot(WJ.T, res)
             Aug = H.copy()
             for a in range(npar):
                 Aug[a, a] += lam * H[a, a] + 1e-12
@@ -311,16 +311,14 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
                 lam *= 10.0
             if lam > 1e7:
                 lam = 1e7
-        H = np.zeros((npar, npar))
         cost = 0.0
         ws = 0.0
         for i in range(m):
             cost += W[i] * res[i] * res[i]
             ws += W[i]
             for a in range(npar):
-                wj = W[i] * J[i, a]
-                for b in range(npar):
-                    H[a, b] += wj * J[i, b]
+                WJ[i, a] = W[i] * J[i, a]
+        H = np.dot(WJ.T, J)
         s2 = cost / max(ws - npar, 1.0)
         try:
             Hi = np.linalg.inv(H)
@@ -404,8 +402,11 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
         A0 = 1.0 / (0.5 * r_init) ** 2
     else:
         A0 = 1.0 / r_init ** 2
-    # parameters: cx cy A11 A12 A22 a b [logk] gx gy (background gradient, per px)
-    npar = 9 if gauss else 10
+    # parameters: cx cy A11 A12 A22 a b [logk] gx gy (background gradient, per px) and,
+    # for the disc, the background's curvature qxx qxy qyy: a pin on a curved, tilted
+    # surface sits on shading that varies to second order across the patch (a shading
+    # valley through a pin biased its plane-background fit by 0.1-1 px at full lift)
+    npar = 9 if gauss else 13
     theta = np.zeros((n, npar))
     theta[:, 0], theta[:, 1] = cx, cy
     theta[:, 2], theta[:, 3], theta[:, 4] = A0, 0.0, A0
