@@ -502,29 +502,29 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
         cov_full = np.zeros((n, npar, npar))
         cov_full[:, :2, :2] = cov2
         Wt = np.broadcast_to(wsum[:, None] / m, (n, m))
-    cov = cov_full[:, :2, :2]
-    # Thin ellipses (a pin seen at a grazing angle) are fitted less reliably than the
-    # noise alone says (partial self-occlusion, sub-pixel minor axis): inflate.
-    ev = np.linalg.eigvalsh(np.stack([np.stack([theta[:, 2], theta[:, 3]], -1),
-                                      np.stack([theta[:, 3], theta[:, 4]], -1)], -2))
-    with np.errstate(invalid="ignore", divide="ignore"):
+    # a fit that diverged (not ok below) may overflow here: no warnings for it
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        cov = cov_full[:, :2, :2]
+        # Thin ellipses (a pin seen at a grazing angle) are fitted less reliably than the
+        # noise alone says (partial self-occlusion, sub-pixel minor axis): inflate.
+        ev = np.linalg.eigvalsh(np.stack([np.stack([theta[:, 2], theta[:, 3]], -1),
+                                          np.stack([theta[:, 3], theta[:, 4]], -1)], -2))
         ratio = np.sqrt(np.clip(ev[:, 0], 1e-12, None) / np.clip(ev[:, 1], 1e-12, None))
-    extra = model_sigma_px ** 2 + (0.1 * np.clip(0.5 / ratio - 1.0, 0.0, 5.0)) ** 2
-    cov = cov + extra[:, None, None] * np.eye(2)[None]
-    detA = theta[:, 2] * theta[:, 4] - theta[:, 3] ** 2
-    with np.errstate(invalid="ignore", divide="ignore"):
+        extra = model_sigma_px ** 2 + (0.1 * np.clip(0.5 / ratio - 1.0, 0.0, 5.0)) ** 2
+        cov = cov + extra[:, None, None] * np.eye(2)[None]
+        detA = theta[:, 2] * theta[:, 4] - theta[:, 3] ** 2
         radius = 1.0 / np.sqrt(np.sqrt(np.maximum(detA, 1e-30)))
         if gauss:
             radius = 2.0 * radius  # report ~ the visible radius (2 sigma)
-    rms = np.sqrt(cost / Wt.sum(1))
-    amp = theta[:, 5]
-    # a usable centre has a positive definite covariance of at most ~1 px
-    c_ok = (cov[:, 0, 0] > 0) & (cov[:, 1, 1] > 0) & \
-        (cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0] > 0) & \
-        (cov[:, 0, 0] < 1.0) & (cov[:, 1, 1] < 1.0)
-    ok = (amp > 0) & np.isfinite(cov).all((1, 2)) & c_ok & (detA > 0) & \
-        (np.abs(theta[:, 0]) < half - 1) & (np.abs(theta[:, 1]) < half - 1) & \
-        (radius > 0.3) & (radius < 3.0 * radius_px + 2) & (amp > 3 * rms)
+        rms = np.sqrt(cost / Wt.sum(1))
+        amp = theta[:, 5]
+        # a usable centre has a positive definite covariance of at most ~1 px
+        c_ok = (cov[:, 0, 0] > 0) & (cov[:, 1, 1] > 0) & \
+            (cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0] > 0) & \
+            (cov[:, 0, 0] < 1.0) & (cov[:, 1, 1] < 1.0)
+        ok = (amp > 0) & np.isfinite(cov).all((1, 2)) & c_ok & (detA > 0) & \
+            (np.abs(theta[:, 0]) < half - 1) & (np.abs(theta[:, 1]) < half - 1) & \
+            (radius > 0.3) & (radius < 3.0 * radius_px + 2) & (amp > 3 * rms)
     uv = np.stack([c[:, 0] + theta[:, 0], c[:, 1] + theta[:, 1]], 1)
     shape = np.stack([theta[:, 2], theta[:, 3], theta[:, 4],
                       theta[:, 7] if not gauss else np.zeros(n)], 1)
