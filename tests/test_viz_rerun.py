@@ -135,8 +135,19 @@ def test_every_stage_is_in_the_file(run, full):
     pos = np.array(values_at(ents[paths.OBSERVED_PINS], "Points3D:positions", paths.FRAME, f))
     X = tr["X"][f]
     np.testing.assert_allclose(pos, X[np.isfinite(X).all(axis=1)], atol=1e-4)
+    # the blueprint is stored with the recording, and every view looks at logged data
     from rerun.chunk import RrdReader
-    assert RrdReader(path).blueprints(), "the blueprint is stored with the recording"
+
+    reader = RrdReader(path)
+    assert reader.blueprints(), "the blueprint is stored with the recording"
+    origins = []
+    for ch in reader.stream(store=reader.blueprints()[0]):
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            origins += [o[0] for o in rb.column("ViewBlueprint:space_origin").to_pylist()]
+    assert len(origins) >= 15
+    for o in origins:
+        assert any(e == o or e.startswith(o + "/") for e in ents), f"view on {o}: nothing logged"
 
 
 def test_camera_poses_are_in_the_specimen_frame(run, full):
