@@ -130,9 +130,10 @@ def fig_tracking(tr: dict[str, np.ndarray]):
     a1.plot(frames, np.isfinite(X).all(axis=2).sum(axis=1), "k-", lw=2, label="3D")
     uv = tr.get("uv")
     if uv is not None:
+        cams = ("left", "right") if uv.shape[0] == 2 else tuple(range(uv.shape[0]))
         for c in range(uv.shape[0]):
             a1.plot(frames, np.isfinite(uv[c]).all(axis=2).sum(axis=1), "--", lw=1,
-                    label=f"2D camera {c}")
+                    label=f"2D {cams[c]}")
     a1.axhline(P, color="#999", lw=0.8, ls=":")
     a1.set_ylim(-0.5, P + 0.5)
     a1.set_xlabel("frame")
