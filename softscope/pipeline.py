@@ -595,7 +595,7 @@ def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
             if k in after and k not in sig:
                 params[k] = {**params[k], "value": after[k],
                              "base_value": params[k].get("value"),
-                             "status": "refitted with the effects found"
+                             "status": "refitted"
                              if dia.get("found") else params[k].get("status"),
                              "sigma": (dia.get("sigma_after") or {}).get(k,
                                                                        params[k].get("sigma"))}

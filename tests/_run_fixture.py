@@ -1,8 +1,8 @@
 """A small but complete softscope run directory, built by the product itself.
 
 Used by the pipeline, rerun-recording and report tests. ``softscope demo``'s code path runs
-for real on cheap settings: ``data_synth`` renders the experiment beam (FE truth on its
-100 x 10 x 4 mesh, gravity concealed, 15 frames at 960 x 600, 6 calibration views), then
+for real on cheap settings: ``data_synth`` renders the experiment beam (FE truth on a
+50 x 6 x 3 mesh, gravity concealed, 15 frames at 960 x 600, 5 calibration views), then
 ``softscope.pipeline.run`` calibrates, tracks, inverts (a 20 x 3 x 2 mesh: never the
 truth's), diagnoses (three candidates of the library), exports the fit and the FE surface,
 writes report.html and run.rrd.
@@ -20,8 +20,9 @@ from pathlib import Path
 _CACHE: dict[str, Path] = {}
 
 #: the scene of the fixture: cheap, all pins tracked in every frame
-OVERRIDES = {"fps": 5, "load.amplitude_mm": 12.0, "board.n_views": 6,
-             "cameras.width_px": 960, "cameras.height_px": 600, "cameras.focal_px": 1050.0}
+OVERRIDES = {"fps": 5, "load.amplitude_mm": 12.0, "board.n_views": 5,
+             "cameras.width_px": 960, "cameras.height_px": 600, "cameras.focal_px": 1050.0,
+             "truth_mesh": [50, 6, 3]}
 INV_MESH = (20, 3, 2)
 LEVELS = 8
 #: the candidates the fixture's diagnosis tries (the others are excluded, for speed)

@@ -20,12 +20,38 @@ def test_readme_opens_with_the_two_setup_commands():
     assert "python3 -m pytest -q tests" in ci
 
 
-def test_python_quickstart_runs(capsys):
-    text = README.read_text()
-    block = text.split("## Python quickstart", 1)[1]
-    code = re.search(r"```python\n(.*?)```", block, re.S).group(1)
+def _blocks() -> list[str]:
+    block = README.read_text().split("## Python quickstart", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```python\n(.*?)```", block, re.S)
+
+
+def test_python_quickstart_runs(tmp_path_factory, tmp_path, monkeypatch, capsys):
+    """The pipeline quickstart, as written, on the small rendered recording of the tests
+    (its data folder stands in for ``softscope-demo/data``; cached stages are reused)."""
+    import shutil
+
+    import _run_fixture
+
+    run = _run_fixture.run_dir(tmp_path_factory)
+    code = _blocks()[0]
+    assert len(code.strip().splitlines()) <= 6
+    demo = tmp_path / "softscope-demo"
+    shutil.copytree(run.parent / "data", demo / "data")
+    shutil.copytree(run, tmp_path / "my-run")      # the same inputs: every stage cached
+    monkeypatch.chdir(tmp_path)
     ns: dict = {}
     exec(compile(code, "README quickstart", "exec"), ns)
+    res = ns["res"]
+    # the computing stages are reused (report and recording follow the options: no truth)
+    assert [k for k in ("calibrate", "track", "invert", "diagnose", "export")
+            if not res.stages[k].get("cached")] == []
+    out = capsys.readouterr().out
+    assert "E_b" in out and "diagnosis" in out and res.diagnosis["message"] in out
+
+
+def test_fe_quickstart_runs(capsys):
+    ns: dict = {}
+    exec(compile(_blocks()[1], "README FE quickstart", "exec"), ns)
     sol = ns["sol"]
     # FElupe gives uz = 29.850 mm at x = 40 mm on the top edge for this case
     assert abs(sol.keypoints[-1, 0, 2] - 29.850) < 1e-3
