@@ -177,12 +177,13 @@ def _crop(image: np.ndarray, roi: tuple[int, int, int, int] | None
 
 @njit(cache=True, nogil=True)
 def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
-    """Blurred elliptical disc on a quadratic background; fills F (m,) and, if
-    ``want_j``, J (m, 13)."""
+    """Blurred elliptical disc on a tilted-plane (10 parameters) or quadratic (13)
+    background; fills F (m,) and, if ``want_j``, J (m, len(th))."""
     m = X.shape[0]
     cx, cy, A11, A12, A22, aa, bb, lk, gxp, gyp = th[0], th[1], th[2], th[3], th[4], \
         th[5], th[6], th[7], th[8], th[9]
-    qxx, qxy, qyy = th[10], th[11], th[12]
+    quad = th.shape[0] > 10
+    qxx, qxy, qyy = (th[10], th[11], th[12]) if quad else (0.0, 0.0, 0.0)
     kap = math.exp(lk)
     half = 0.0
     for i in range(m):
@@ -234,9 +235,10 @@ def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
         J[i, 7] = aa * (-gz * z)
         J[i, 8] = xs
         J[i, 9] = ys
-        J[i, 10] = xs * xs
-        J[i, 11] = xs * ys
-        J[i, 12] = ys * ys
+        if quad:
+            J[i, 10] = xs * xs
+            J[i, 11] = xs * ys
+            J[i, 12] = ys * ys
 
 
 @njit(cache=True, nogil=True)
@@ -346,9 +348,21 @@ def _patches(image: np.ndarray, centres: np.ndarray, half: int) -> tuple[np.ndar
     return image[rows, cols].astype(float), c
 
 
+def _thin(shape: np.ndarray, ratio: float = 0.6) -> np.ndarray:
+    """Ellipses (A11, A12, A22, ...) whose minor/major axis ratio is below ``ratio``."""
+    tr = shape[:, 0] + shape[:, 2]
+    det = shape[:, 0] * shape[:, 2] - shape[:, 1] ** 2
+    with np.errstate(invalid="ignore"):
+        disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
+        lo, hi = tr / 2 - disc, tr / 2 + disc          # eigenvalues of A: 1 / semi-axis^2
+        r = np.sqrt(lo / hi)                           # minor / major semi-axis
+    return np.isfinite(r) & (r < ratio)
+
+
 def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: str = "bright",
              model: str = "disc", iterations: int = 12, model_sigma_px: float = 0.0,
-             init_shape: np.ndarray | None = None) -> Detections:
+             init_shape: np.ndarray | None = None,
+             quadratic: np.ndarray | bool | None = None) -> Detections:
     """Fit the pin model around each seed (batched Levenberg-Marquardt).
 
     Parameters
@@ -358,6 +372,8 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     radius_px : expected pin radius, px (sets the patch size and the initial shape).
     init_shape : (N, 4) optional starting ellipse and edge (A11, A12, A22, log k) per seed,
         e.g. each pin's fit in the previous frame (fewer iterations).
+    quadratic : per seed (or for all), fit the disc on a quadratic background instead of a
+        plane; None: for the seeds whose ``init_shape`` is a thin ellipse (axis ratio < 0.6).
     polarity : ``"bright"`` or ``"dark"``.
     model : ``"disc"`` or ``"gaussian"``.
 
@@ -403,9 +419,10 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     else:
         A0 = 1.0 / r_init ** 2
     # parameters: cx cy A11 A12 A22 a b [logk] gx gy (background gradient, per px) and,
-    # for the disc, the background's curvature qxx qxy qyy: a pin on a curved, tilted
-    # surface sits on shading that varies to second order across the patch (a shading
-    # valley through a pin biased its plane-background fit by 0.1-1 px at full lift)
+    # for thin discs, the background's curvature qxx qxy qyy: a pin seen at a grazing
+    # angle on the curved, tilted beam sits on shading that varies to second order across
+    # its patch (a shading valley biased its plane-background fit by 0.1-1 px at full
+    # lift); a round pin keeps the plane (3 parameters fewer: 15 % less centre noise)
     npar = 9 if gauss else 13
     theta = np.zeros((n, npar))
     theta[:, 0], theta[:, 1] = cx, cy
@@ -496,9 +513,20 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
                 except np.linalg.LinAlgError:
                     pass
     else:
-        theta, cov2, cost, wsum = _lm_disc(np.ascontiguousarray(Z), np.ascontiguousarray(theta),
-                                           X.astype(float), Y.astype(float), float(half),
-                                           int(iterations))
+        if quadratic is None:   # auto: thin ellipses (from the starting shape) only
+            quad = np.zeros(n, bool)
+            if init_shape is not None:
+                quad = _thin(np.asarray(init_shape, float).reshape(n, 4))
+        else:
+            quad = np.broadcast_to(np.asarray(quadratic, bool), (n,))
+        cov2 = np.full((n, 2, 2), np.nan)
+        cost, wsum = np.zeros(n), np.zeros(n)
+        for sel, k in ((~quad, 10), (quad, 13)):
+            if sel.any():
+                th_k, cov2[sel], cost[sel], wsum[sel] = _lm_disc(
+                    np.ascontiguousarray(Z[sel]), np.ascontiguousarray(theta[sel, :k]),
+                    X.astype(float), Y.astype(float), float(half), int(iterations))
+                theta[sel, :k] = th_k
         cov_full = np.zeros((n, npar, npar))
         cov_full[:, :2, :2] = cov2
         Wt = np.broadcast_to(wsum[:, None] / m, (n, m))

@@ -26,8 +26,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from softscope.errors import InputError
-from tracking.detect import (DetectorConfig, Detections, bandpass, detect, estimate_radius,
-                             fit_pins, noise_level, seed_points)
+from tracking.detect import (DetectorConfig, Detections, _thin, bandpass, detect,
+                             estimate_radius, fit_pins, noise_level, seed_points)
 
 # Per pin-frame flags (bit field).
 MISSED = 1        # no detection assigned in this frame (values are NaN)
@@ -406,7 +406,8 @@ class PinTracker:
                     if sus.any():
                         cold = fit_pins(image, seeds[cols[sus]], self.radius, self.polarity,
                                         self.cfg_det.model, self.cfg_det.iterations,
-                                        self.cfg_det.model_sigma_px)
+                                        self.cfg_det.model_sigma_px,
+                                        quadratic=_thin(self.shape[rows[sus]]))
                         better = cold.ok & (~det.ok[sus] | (cold.rms < 1.05 * det.rms[sus]))
                         det = _replace_rows(det, np.where(sus)[0][better], cold.subset(better))
                 tol = np.minimum((1 + self.config.radius_tolerance)
