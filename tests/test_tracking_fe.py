@@ -70,8 +70,8 @@ def test_fe_truth_ids_and_camera_frame_accuracy(fe):
     frac, swaps = _ids(res, truth)
     assert frac >= 0.999 and swaps == 0, (frac, swaps)
     # Before registration (the true cameras' world is the specimen frame): the stereo
-    # error alone. Measured 0.031 mm RMS, 0.011 mm median, 0.013 mm at rest (with a plane
-    # background under the pin model it was 0.069 mm: a pin in a shading valley at full
+    # error alone. Measured 0.030 mm RMS, 0.011 mm median, 0.011 mm at rest (with a plane
+    # background under every pin it was 0.069 mm: a thin pin in a shading valley at full
     # lift was fitted ~1 px off). The grazing pins carry the largest errors and say so
     # through their covariance.
     e = np.linalg.norm(res.Y - T, axis=-1)
@@ -97,11 +97,11 @@ def test_fe_truth_registration_error_is_the_roll(fe):
     # translation, pitch and yaw from the clamps: right; which end is x = 0: right
     assert abs(rv[1]) < 0.05 and abs(rv[2]) < 0.05 and np.linalg.norm(reg.t) < 0.1, (rv, reg.t)
     # roll from the actuator's direction of motion: off by the edge pins' lateral motion
-    # (measured 0.46 deg); the bound guards against it getting worse
+    # (measured 0.47 deg); the bound guards against it getting worse
     assert abs(rv[0]) < 0.6, rv
     e = np.linalg.norm(res.X - T, axis=-1)
     rms = float(np.sqrt(np.nanmean(e ** 2)))
-    assert rms < 0.14, rms                                    # measured 0.113 mm
+    assert rms < 0.14, rms                                    # measured 0.118 mm
     # the 6 nuisance parameters refined against the state (here: the truth) remove it
     f = res.nuisance_function()
     ok = np.isfinite(res.X[..., 0])
