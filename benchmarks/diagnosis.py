@@ -99,6 +99,9 @@ def run_case(work: Path, name: str, effects: dict[str, float], seed: int, calib:
     else:
         kw = {"calib": calib}
     t1 = time.time()
+    # a fresh run folder: the recording is reused, the run is not (a stale inversion
+    # journal from other code would be refused)
+    shutil.rmtree(work / name / "run", ignore_errors=True)
     res = run(exp, out=work / name / "run", workers=workers, budget=budget, seed=0,
               mesh=mesh, levels=levels, diagnose=True, exclude=exclude, report=False,
               rerun=False, truth=data / "truth.json", **kw)
@@ -129,6 +132,9 @@ def row_of(name: str, effects: dict[str, float], diag: dict[str, Any], tp: dict[
         m = diag["moduli"][k]
         row[f"ratio_err_{k}"] = m["E_a"] / m["E_b"] / ratio_t - 1
         row[f"E_b_err_{k}"] = m["E_b"] / tp["E_b"] - 1
+    wo = diag["moduli"].get("without_pins")
+    if wo:
+        row["ratio_err_without_pins"] = wo["E_a"] / wo["E_b"] / ratio_t - 1
     row["named_first"] = bool(found) and eff in MAGNITUDE and found[0] == eff
     if eff in MAGNITUDE and row["named_first"]:
         par, truth_of = MAGNITUDE[eff]
@@ -197,6 +203,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                     "(a second run reuses them)")
     ap.add_argument("--only", nargs="*", help="run only the cases whose name starts so")
     ap.add_argument("--budget", type=int, default=40, help="inversion budget per case")
+    ap.add_argument("--levels", type=int, default=32, help="inversion lift levels")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = ap.parse_args(argv)
@@ -212,13 +219,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             t0 = time.time()
             try:
                 row = run_case(work, name, effects, seed, calib, budget=args.budget,
-                               workers=args.workers, **extra)
+                               workers=args.workers, levels=args.levels, **extra)
             except Exception as exc:  # noqa: BLE001 - a failed case is a row, not the end
                 print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
                 continue
             if calib is None:
                 calib = Path(row["calib"])
             rows.append(row)
+            if args.json:  # as we go: a long matrix interrupted keeps its rows
+                Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
             print(f"{name}: {row['verdict']}, found {row['found']}, chi2/dof "
                   f"{row['chi2_before']:.3g} -> {row['chi2_after']:.3g} "
                   f"({time.time() - t0:.0f} s)", flush=True)

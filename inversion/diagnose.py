@@ -681,11 +681,34 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         if not alarm:
             break
     R_after = split_pins(r_cur)
+    without = None
     if not found:
         msg = ("unexplained: the misfit is not noise (chi2/dof "
                f"{chi2_0 / dof_0:.3g}) and no candidate in the library explains it; it is "
                + _describe_location(loc))
         verdict = "unexplained"
+        hot = list(loc.get("pins", []))
+        n_pins = R0.shape[1] if R0 is not None else 0
+        if hot and n_pins >= 6 and len(hot) <= max(2, n_pins // 6) and polish_base:
+            # a misfit held by one or two pins drags the base fit: what do the others say?
+            say(f"refitting the base without pin(s) {hot}")
+            keep = np.ones(observations.size)
+            off = observations.offsets[observations.names.index(pins_block)]
+            mask = np.zeros(R0.shape, bool)
+            mask[:, hot] = True
+            keep[off:off + mask.size][mask.ravel()] = 0.0
+            sc = scale * keep[observations.observed]
+            rw = r0 * sc
+            Jw = J * sc[:, None]
+            pw, rw, _, c_w, _ = _gauss_newton(ev, co0, {n: float(fit[n]) for n in names}, rw,
+                                              Jw, sc, polish_base, say=say, cheap=cheap)
+            n_w = int(np.count_nonzero(sc))
+            dof_w = max(n_w - len(names), 1)
+            without = {"pins": hot, "params": pw, "chi2": c_w, "dof": dof_w,
+                       "p_chi2": float(stats.chi2.sf(c_w, dof_w))}
+            msg += (f"; without pin{'s' if len(hot) > 1 else ''} "
+                    f"{', '.join(map(str, hot))} the base model fits with chi2/dof "
+                    f"{c_w / dof_w:.3g}")
     else:
         named = ", ".join(f["effect"] for f in found)
         msg = f"missing physics: {named} ({found[0]['explanation']}); chi2/dof " \
@@ -695,6 +718,7 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
             msg += "; a structured residual remains, " + _describe_location(locate(R_after, lift))
     d = Diagnosis(verdict, alpha, chi2_0, dof_0, chi2_cur, dof_cur, sig_rep, sig_est, loc,
                   ranking, found, base, current, ev.count, msg,
-                  {"before": tests0, "after": tests_cur, "skipped": skipped, "noise": noise})
+                  {"before": tests0, "after": tests_cur, "skipped": skipped, "noise": noise,
+                   "without_pins": without})
     d.arrays = {**arrays, "residual_after": r_cur.copy()}
     return d

@@ -480,6 +480,10 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         doc["moduli"]["ratio_E_a_E_b"] = {
             k: d.params_before["E_a"] / d.params_before["E_b"] if k == "before"
             else d.params_after["E_a"] / d.params_after["E_b"] for k in ("before", "after")}
+    wo = d.tests.get("without_pins")
+    if wo:
+        doc["moduli"]["without_pins"] = {"pins": wo["pins"],
+                                         **{n: wo["params"][n] for n in space.names}}
     doc["model_error"] = None if correction is None else {
         "method": "defect correction: (refined - inversion mesh) at the base fit, times the "
                   "fitted model_error_scale",
