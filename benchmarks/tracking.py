@@ -59,12 +59,15 @@ def tracking_speed(frames: list[np.ndarray], n_pins: int) -> dict:
     t_start = time.perf_counter() - t0
     for f in range(1, min(4, len(frames))):   # warm-up (numba cache load)
         tr.step(frames[f], f)
-    tr = PinTracker(n_pins)
-    tr.start(frames[0])
-    w0, c0 = time.perf_counter(), time.process_time()
-    for f in range(1, len(frames)):
-        tr.step(frames[f], f)
-    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    wall, cpu = np.inf, np.inf
+    for _ in range(3):   # best of 3: the machine is shared, other load only slows a run
+        tr = PinTracker(n_pins)
+        tr.start(frames[0])
+        w0, c0 = time.perf_counter(), time.process_time()
+        for f in range(1, len(frames)):
+            tr.step(frames[f], f)
+        wall = min(wall, time.perf_counter() - w0)
+        cpu = min(cpu, time.process_time() - c0)
     n = len(frames) - 1
     return {"start_s": t_start, "fps_wall": n / wall, "fps_cpu": n / cpu}
 
@@ -212,9 +215,9 @@ def main() -> None:
     print(line + f" ({left[0].shape[1]} x {left[0].shape[0]}, one camera)")
 
     sp = tracking_speed(left, info.n_pins)
-    print(f"detection + tracking, one camera: {sp['fps_wall']:.0f} fps wall, "
+    print(f"detection + tracking, one camera (best of 3): {sp['fps_wall']:.0f} fps wall, "
           f"{sp['fps_cpu']:.0f} fps of CPU time (first frame: {sp['start_s']:.2f} s "
-          "to find the pins' scale and IDs)")
+          "to find the pins' scale and IDs, numba cache load included)")
 
     proj0 = np.asarray(truth["pins_px"]["left"])[0]
     tr = PinTracker(info.n_pins)

@@ -114,6 +114,13 @@ def test_bad_inputs_give_one_clear_line(dataset, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "frame 0" in err and "declares 20" in err and "left.avi" in err
 
+    # --out is a file, or lies under one: refused before any work, naming it
+    (tmp_path / "afile").write_text("x")
+    for out in (tmp_path / "afile", tmp_path / "afile" / "sub"):
+        rc = _track(ds, out, "left.avi", "right.avi")
+        err = capsys.readouterr().err
+        assert rc == 2 and "afile" in err and "Traceback" not in err
+
 
 def test_a_pin_lost_for_good_is_named_with_file_and_frame(dataset, tmp_path, capsys):
     import cv2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 NAME = "track"
 HELP = "track the pins in two videos and triangulate their 3D trajectories (specimen frame)"
@@ -50,6 +51,11 @@ def run(args: argparse.Namespace, ctx) -> int:
         raise InputError(f"--fps must be > 0, got {args.fps}")
     if args.max_gap < 1:
         raise InputError(f"--max-gap must be >= 1, got {args.max_gap}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder (--out names the output folder)")
+    if any(p.exists() and not p.is_dir() for p in out.parents):
+        raise InputError(f"{out}: cannot create the output folder (a parent is a file)")
     det = DetectorConfig(radius_px=args.pin_radius_px, polarity=args.polarity)
     trk = TrackerConfig(max_gap=args.max_gap)
     ctx.info(f"tracking {args.left} and {args.right} ...")
