@@ -118,15 +118,16 @@ def find_seeds(response: np.ndarray, radius_px: float, threshold: float,
     k = max(3, 2 * int(round(0.75 * radius_px)) + 1)
     dil = cv2.dilate(r, np.ones((k, k), np.uint8))
     mask = (r >= dil) & (r > threshold)
-    # Plateaus give several equal maxima side by side: keep the first of each (no other
-    # maximum just above it or to its left).
-    dup = np.zeros_like(mask)
-    dup[1:, :] |= mask[:-1, :]
-    dup[:, 1:] |= mask[:, :-1]
-    dup[1:, 1:] |= mask[:-1, :-1]
-    dup[1:, :-1] |= mask[:-1, 1:]
-    mask &= ~dup
     rows, cols = np.nonzero(mask)
+    # Plateaus give several equal maxima side by side: keep the first of each (no other
+    # maximum just above it or to its left), checked at the maxima only.
+    h, w = mask.shape
+    dup = np.zeros(len(rows), bool)
+    for dr, dc in ((-1, 0), (0, -1), (-1, -1), (-1, 1)):
+        rr, cc = rows + dr, cols + dc
+        inside = (rr >= 0) & (cc >= 0) & (cc < w)
+        dup[inside] |= mask[rr[inside], cc[inside]]
+    rows, cols = rows[~dup], cols[~dup]
     vals = r[rows, cols]
     order = np.argsort(-vals)
     uv = np.stack([cols[order], rows[order]], 1)
