@@ -628,8 +628,14 @@ def model_check(report: IdentifiabilityReport, space: Space, active: Sequence[in
     for c in report.combinations:
         if len(c.coefficients) == len(dz):
             d = float(np.dot(c.coefficients, dz))
-            c = Combination(c.label, c.value, float(math.hypot(c.sigma_z, d)), c.log, c.unit,
-                            c.coefficients)
+            new_c = Combination(c.label, c.value, float(math.hypot(c.sigma_z, d)), c.log,
+                                c.unit, c.coefficients)
+            # the notes of the parameters it stands in for quote it: keep them in step
+            for n, e in estimates.items():
+                if c.text() in e.note:
+                    estimates[n] = ParameterEstimate(**{**e.to_dict(), "note": e.note.replace(
+                        c.text(), new_c.text())})
+            c = new_c
         combos.append(c)
     note = (f"model check: {label} at the optimum gives chi2 {chi2_check:.4g} (this model "
             f"{report.chi2:.4g}); its shift of the optimum is counted in the sigmas")

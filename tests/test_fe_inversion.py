@@ -215,6 +215,7 @@ def test_case4_noisy_data_from_a_finer_mesh():
     # counts the discretisation shift in the sigmas: the edge's interval now holds the truth
     assert any(n.startswith("model check: the 30 x 9 x 6 mesh") for n in rep.notes)
     assert abs(edge[0].value - 30.0) < 2.0 * edge[0].sigma_z < 2.0, edge[0]
+    assert f"measured instead: {edge[0].text()}" in rep.estimates["W"].note
 
 
 # --------------------------------------------------------------------------- softscope invert
