@@ -366,10 +366,19 @@ class Known(_Strict):
         return self
 
 
-def default_mesh(length_mm: float, width_mm: float, thickness_mm: float
-                 ) -> tuple[int, int, int]:
+def default_mesh(length_mm: float, width_mm: float, thickness_mm: float,
+                 membrane: bool = False) -> tuple[int, int, int]:
     """The inversion's default hex mesh: cells of about 2.5 mm along x, 4.2 mm along y
-    and 4 through a thickness of a few mm (20 x 6 x 4 for the 50 x 25 x 3 mm paper beam)."""
+    and 4 through a thickness of a few mm (20 x 6 x 4 for the 50 x 25 x 3 mm paper beam).
+
+    With a membrane (a thin stiff layer on a face), 1 mm along x and 2 through the
+    thickness (plus the membrane's own layer): 100 x 6 x 2 for the experiment beam. The
+    2.5 mm cells put the membrane's modulus a third low there (4 % in the force) from the
+    truth's own noise-free pins; 1 mm cells are within 2 % (0.14 %) and cost less
+    (docs/fe_inversion.md, "The inversion mesh")."""
+    if membrane:
+        return (max(4, math.ceil(length_mm / 1.0 - 1e-9)), max(2, math.ceil(width_mm / 4.2)),
+                2)
     return (max(4, math.ceil(length_mm / 2.5 - 1e-9)), max(2, math.ceil(width_mm / 4.2)),
             max(2, min(8, math.ceil(4 * thickness_mm / 3 - 1e-9))))
 
@@ -563,7 +572,8 @@ class Experiment(_Strict):
             d.setdefault("nu", 0.45)  # SVK cannot be incompressible; fem's default
         d.update(defaults or {})
         m = tuple(int(v) for v in (mesh or default_mesh(s.length_mm, s.width_mm,
-                                                        s.thickness_mm)))
+                                                        s.thickness_mm,
+                                                        self.membrane is not None)))
         if len(m) != 3 or min(m) < 1:
             raise InputError(f"mesh must be three positive cell counts, got {mesh}")
         t = self.frame_times

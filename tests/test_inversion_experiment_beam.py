@@ -7,10 +7,11 @@ load cell written as force.csv) -> ``softscope calibrate`` -> ``softscope track`
 ``softscope invert``, all through the command line. Cheap settings: the ramp up only
 (15 frames at 15 fps), 8 calibration views, 2 x 2 supersampling, no MP4.
 
-The inversion runs on 100 x 6 x 2 cells: 1 mm along x like the truth (never the truth's
-mesh). The default 2.5 mm cells (40 x 6 x 4) are far off on this beam (E_a 34 % low on the
-noise-free truth; docs/fe_inversion.md), and E_a is sensitive to the tracking's systematic
-errors, so the 2 % criterion is about the whole chain, not only the optimiser.
+The inversion runs on the default mesh for a membrane beam, 100 x 6 x 2 cells: 1 mm along
+x like the truth (never the truth's mesh). The 2.5 mm cells of the plain default (40 x 6 x 4)
+are far off on this beam (E_a 34 % low on the noise-free truth; docs/fe_inversion.md), and
+E_a is sensitive to the tracking's systematic errors, so the 2 % criterion is about the
+whole chain, not only the optimiser.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ pytestmark = pytest.mark.slow   # a rendered FE recording: about 1.5 min alone, 
 SYNTH = ["--effect", "none", "--set", "fps=15", "--set", "load.hold_s=0",
          "--set", "load.ramp_down_s=0", "--set", "board.n_views=8", "--supersample", "2",
          "--calib-supersample", "2", "--no-mp4", "-q"]
-MESH = "100,6,2"
 
 
 @pytest.fixture(scope="session")
@@ -55,7 +55,7 @@ def _invert(recording: Path, out: str, experiment: Path | None = None, *extra: s
     exp = experiment or recording / "data" / "experiment.toml"
     rc = main(["invert", "--experiment", str(exp), "--observed",
                str(recording / "track" / "trajectories.csv"), "--out", str(recording / out),
-               "--workers", "2", "--mesh", MESH, "-q", *extra])
+               "--workers", "2", "-q", *extra])
     assert rc == 0
     return json.loads((recording / out / "result.json").read_text())
 
@@ -85,6 +85,7 @@ def test_moduli_with_the_membrane_known_from_rendered_video(recording):
     t = _truth(recording)
     doc = _invert(recording, "inv2", None, "--budget", "30", "--batch", "4", "--levels", "6")
     assert doc["inputs"]["force_source"].endswith("observations.force_csv")
+    assert doc["model"]["mesh"] == [100, 6, 2]   # the membrane beam's default
     assert doc["evaluations"] <= 30
     par = doc["parameters"]
     for n in ("E_b", "E_a"):
