@@ -152,18 +152,19 @@ def matrix(seeds: list[int], quick: bool) -> list[tuple[str, dict[str, float], i
 
     cases: list[tuple[str, dict[str, float], int, dict]] = []
     for s in seeds:
-        if quick:
-            effs = ["gravity"]
-        else:
-            effs = list(MAGNITUDE)
+        effs = ["gravity"] if quick else ["gravity", "camera_time_offset", "clamp_slip",
+                                          "actuator_error", "membrane_offset"]
         for e in effs:
             cases.append((f"{e}-s{s}", {e: EFFECTS[e].default}, s, {}))
         cases.append((f"control-s{s}", {}, s, {}))
+        cases.append((f"pin_misplaced-s{s}", {"pin_misplaced": 1.0}, s,
+                      {"exclude": ("pin_offset",)}))
         if not quick:
             cases.append((f"control-noisy-s{s}", {}, s, {"read_noise": 2.5}))
             cases.append((f"control-s{s + 100}", {}, s + 100, {}))
-        cases.append((f"pin_misplaced-s{s}", {"pin_misplaced": 1.0}, s,
-                      {"exclude": ("pin_offset",)}))
+            # the slow ones last (the viscoelastic truth and model are rate-dependent)
+            for e in ("compressibility", "viscoelastic"):
+                cases.append((f"{e}-s{s}", {e: EFFECTS[e].default}, s, {}))
     return cases
 
 
@@ -206,7 +207,20 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ap.add_argument("--levels", type=int, default=32, help="inversion lift levels")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    ap.add_argument("--report", nargs="+", metavar="JSON",
+                    help="print the table and last line of rows written by --json (several "
+                         "files: their rows in order, a later row replacing an earlier one "
+                         "of the same case), run nothing")
     args = ap.parse_args(argv)
+    if args.report:
+        by_case: dict[str, dict[str, Any]] = {}
+        for f in args.report:
+            for r in json.loads(Path(f).read_text()):
+                by_case[r["case"]] = r
+        rows = list(by_case.values())
+        print(table(rows))
+        print(summary_line(rows))
+        return rows
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="diag-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -480,8 +480,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
              executor=None, pins_block: str = "pins", max_iter: int = 4,
              polish_base: int = 0, model_sigma: np.ndarray | None = None,
              systematic: float = 0.0, cheap: Sequence[str] | None = None,
-             refit_ratio: float = 0.25, progress: Callable[[str], None] | None = None
-             ) -> Diagnosis:
+             refit_ratio: float = 0.25, refresh: Callable[[dict], bool] | None = None,
+             progress: Callable[[str], None] | None = None) -> Diagnosis:
     """Diagnose the misfit of a base fit (see the module docstring).
 
     Parameters
@@ -506,6 +506,9 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         None: every parameter is cheap (exact Gauss-Newton).
     refit_ratio : a candidate after the first is refitted only if its score is at least
         this fraction of the best score.
+    refresh : called with the parameters after an effect is accepted; returns True when it
+        has remade the model there (simulate then answers differently: a discretisation
+        correction recomputed with the effect on), and the fit is polished again.
     progress : called with a status line now and then.
     """
     if not 0 < alpha < 0.5:
@@ -677,6 +680,29 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         current_names = current_names + [q.name for q in c.parameters]
         remaining = [x for x in remaining if x.name != c.name]
         r_cur, J_cur = res["r"], res["J"]
+        if refresh is not None and refresh(current):
+            # the model itself depends on the fit (a discretisation correction made at the
+            # base fit, say): remake it at the new parameters and polish again
+            say("model refreshed at the new parameters: polishing")
+            co = _Coords(space, current_names, cands)
+            r1 = ev.batch([current])[0]
+            if r1 is not None:
+                r1 = r1 * scale
+                x = co.to_x(current)
+                h = co.fd_steps(x)
+                ci = [k for k, n in enumerate(current_names) if n in cheap]
+                pts = []
+                for k in ci:
+                    xk = x.copy()
+                    xk[k] += h[k]
+                    pts.append(co.to_params(xk, current))
+                for k, rk in zip(ci, ev.batch(pts)):
+                    if rk is not None:
+                        J_cur[:, k] = (rk * scale - r1) / h[k]
+                current, r_cur, J_cur, c1, _ = _gauss_newton(ev, co, current, r1, J_cur,
+                                                             scale, 2, say=say, cheap=cheap)
+                found[-1]["values"] = {q.name: current[q.name] for q in c.parameters}
+                found[-1]["refreshed"] = True
         alarm, chi2_cur, dof_cur, tests_cur = detect(r_cur, len(current_names))
         if not alarm:
             break

@@ -457,13 +457,34 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
             fit0["model_error_scale"] = 1.0
             model_sigma = model_error_fraction * np.abs(correction)
         fit_space = Space(list(space.parameters) + extra)
+
+        def refresh(params) -> bool:
+            """The correction remade at the parameters with the effect found."""
+            if correction is None:
+                return False
+            fe = {k: v for k, v in params.items() if k not in OBSERVATION_PARAMETERS}
+            say("discretisation check again, with the effect on")
+            o = {x.key: x for x in rex.run([(0, {**fe, "_mesh": 1.0}),
+                                            (1, {**fe, "_mesh": 0.0})])}
+            if not (o[0].ok and o[1].ok):
+                return False
+            model.correction = np.asarray(o[0].value["pins"]) - np.asarray(o[1].value["pins"])
+            refreshed.append(float(np.sqrt(np.mean(model.correction ** 2))))
+            return True
+
+        refreshed: list[float] = []
         t2 = time.perf_counter()
         d = diagnose(model, obs, fit_space, fit0, candidates=cands, alpha=alpha,
                      lift=np.asarray(exp.load.lift_mm, float), executor=rex,
                      polish_base=4, max_iter=8, progress=say, model_sigma=model_sigma,
-                     systematic=systematic, cheap=OBSERVATION_PARAMETERS)
+                     systematic=systematic, cheap=OBSERVATION_PARAMETERS,
+                     refresh=refresh)
         timing["diagnosis"] = time.perf_counter() - t2
-        sims = {o.key: o for o in rex.run([(0, d.params_before), (1, d.params_after)])}
+        final_correction = model.correction
+        model.correction = correction  # the base fit as the diagnosis saw it
+        sims = {o.key: o for o in rex.run([(0, d.params_before)])}
+        model.correction = final_correction
+        sims.update({o.key + 1: o for o in rex.run([(0, d.params_after)])})
     finally:
         rex.close()
     if not (sims[0].ok and sims[1].ok):
@@ -491,6 +512,7 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         "correction_rms_mm": float(np.sqrt(np.mean(correction ** 2))),
         "correction_max_mm": float(np.abs(correction).max()),
         "model_sigma": f"{model_error_fraction:g} x |correction| in quadrature",
+        "correction_rms_after_effects_mm": refreshed,
         "model_error_scale": {"before": d.params_before.get("model_error_scale"),
                               "after": d.params_after.get("model_error_scale")}}
     doc["registration_refinement"] = {n: d.params_after.get(n) for n in REGISTRATION}
