@@ -47,30 +47,43 @@ def test_with_force_recovers_moduli_and_edge_within_150_simulations():
 
 
 def test_without_force_ratio_recovered_and_moduli_reported_not_identifiable():
+    """Without the force only the ratio and the inner edge are seen; the beam with the
+    labels swapped (the stiffer material as a box [0, 25] mm) fits exactly as well. Which
+    of the two the run ends on depends on the seed's path (and the floating-point order of
+    the machine): either is accepted as the best, and the other must be reported as a
+    separate, equally good optimum, not dropped."""
     model = BeamLike(with_force=False)
     res = optimize(model, beam_space(), model.observations(AT_END), budget=150, batch_size=10,
                    executor="serial", seed=1)
     b = res.best_params
-    assert rel(b["E_a"] / b["E_b"], 0.2) < 2e-3           # the ratio is measured
-    assert rel(b["C"] - b["W"], 25.0) < 2e-3                # and the inner edge
+    swapped = b["E_a"] > b["E_b"]
+    if not swapped:
+        assert rel(b["E_a"] / b["E_b"], 0.2) < 2e-3       # the ratio is measured
+        assert rel(b["C"] - b["W"], 25.0) < 2e-3            # and the inner edge
+    else:
+        assert rel(b["E_a"] / b["E_b"], 5.0) < 2e-3
+        assert rel(b["C"] + b["W"], 25.0) < 2e-3
     for n in ("E_b", "E_a", "W", "C"):
         assert res.status[n] == "not identifiable" and res.sigma[n] is None
     text = res.summary()
     assert "E_b: not identifiable" in text and "E_a: not identifiable" in text
-    assert "E_b/E_a = 5" in text and "C - W = 25" in text
+    assert ("E_a/E_b = 5" if swapped else "E_b/E_a = 5") in text
+    assert ("C + W = 25" if swapped else "C - W = 25") in text
     assert "log10 E_b + log10 E_a" in text                   # the flat direction is named
     rep = res.identifiability
     combo = {c.label: c for c in rep.combinations}
-    assert combo["E_b/E_a"].sigma_z < 0.01 and combo["C - W"].sigma_z < 0.5
+    assert combo["E_a/E_b" if swapped else "E_b/E_a"].sigma_z < 0.01
+    assert combo["C + W" if swapped else "C - W"].sigma_z < 0.5
     # scanned out to the search bounds on both sides: 1e2 .. 1e10 Pa are all equally good
     lo, hi = rep.estimates["E_b"].interval
     assert lo < 1e3 and hi > 1e9
-    # the polish restarts also found the label-swapped optimum (the stiffer material as a
-    # box [0, 25] mm): reported as a separate, equally good optimum, not dropped
     sep = [q for q in rep.equivalences if not q.connected]
     assert len(sep) == 1 and "separate optimum" in text
-    assert rel(sep[0].ranges["E_a"][0] / sep[0].ranges["E_b"][0], 5.0) < 2e-3
-    assert rel(sep[0].ranges["C"][0] + sep[0].ranges["W"][0], 25.0) < 2e-3
+    ratio = sep[0].ranges["E_a"][0] / sep[0].ranges["E_b"][0]
+    assert rel(ratio, 0.2 if swapped else 5.0) < 2e-3
+    edge = (sep[0].ranges["C"][0] - sep[0].ranges["W"][0] if swapped
+            else sep[0].ranges["C"][0] + sep[0].ranges["W"][0])
+    assert rel(edge, 25.0) < 2e-3
 
 
 def test_box_at_the_end_edge_identified_width_not_with_equivalent_optima():
