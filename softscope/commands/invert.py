@@ -61,21 +61,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", metavar="CSV", help="load-cell force: frame,time_s,force_N"
                    "[,sigma_N] (default: the experiment file's observations.force_csv); "
                    "without any, the moduli's common scale is not identifiable")
-    p.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="local worker processes (default 2; 1 = in this process)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="local worker processes (default: [inversion] workers, else 2; "
+                   "1 = in this process)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="a Dask scheduler (tcp://host:8786) to run the simulations on")
     p.add_argument("--resume", action="store_true",
                    help="continue the run whose journal is in --out")
-    p.add_argument("--budget", type=int, default=150, metavar="N",
-                   help="simulations in all (default 150)")
-    p.add_argument("--batch", type=int, default=10, metavar="N",
-                   help="simulations per batch (default 10)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--budget", type=int, metavar="N",
+                   help="simulations in all (default: [inversion] budget, else 150)")
+    p.add_argument("--batch", type=int, metavar="N",
+                   help="simulations per batch (default: [inversion] batch, else 10)")
+    p.add_argument("--seed", type=int, metavar="S",
+                   help="random seed (default: [inversion] seed, else 0)")
     p.add_argument("--mesh", metavar="NX,NY,NZ",
                    help="FE cells along x, y, z (default: about 2.5 mm along x)")
-    p.add_argument("--levels", type=int, default=32, metavar="N",
-                   help="lift levels solved, interpolated to the frames (default 32)")
+    p.add_argument("--levels", type=int, metavar="N",
+                   help="lift levels solved, interpolated to the frames (default: "
+                   "[inversion] levels, else 32)")
     p.add_argument("--check-mesh", metavar="NX,NY,NZ",
                    help="after the fit, run the model once on this (finer) mesh at the "
                    "optimum and count its shift of the parameters in their sigmas "
@@ -395,6 +398,14 @@ def _fmt_params(params: dict[str, Any] | None) -> str:
 
 
 def run(args: argparse.Namespace, ctx: Any) -> int:
+    from softscope.experiment import load_experiment as _load
+
+    inv = _load(args.experiment).inversion      # the file's [inversion]: flags override it
+    for name in ("workers", "budget", "batch", "seed", "levels", "scheduler"):
+        if getattr(args, name) is None:
+            setattr(args, name, getattr(inv, name))
+    if args.mesh is None and inv.mesh:
+        args.mesh = ",".join(str(v) for v in inv.mesh)
     if args.force is None:
         from softscope.experiment import load_experiment
 
