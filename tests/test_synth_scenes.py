@@ -20,9 +20,11 @@ def test_effects_parse_on_off_values_and_none():
     for bad in (["bogus"], ["gravity=lots"], ["none", "gravity"], ["clamp_slip=nan"]):
         with pytest.raises(InputError):
             parse_effects(bad)
-    # all seven concealed effects of the spec are there, each with a non-zero default
+    # the seven concealed effects of the spec, and the out-of-library one the diagnosis
+    # must call unexplained (a pin glued off its stated position), each with a default
     assert set(EFFECTS) == {"gravity", "clamp_slip", "viscoelastic", "compressibility",
-                            "actuator_error", "membrane_offset", "camera_time_offset"}
+                            "actuator_error", "membrane_offset", "camera_time_offset",
+                            "pin_misplaced"}
     assert all(e.default != 0 for e in EFFECTS.values())
 
 

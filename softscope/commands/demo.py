@@ -75,7 +75,7 @@ def make_recording(out: str | Path, effect: str = "gravity", seed: int = 0,
     out = Path(out)
     effects = parse_effects([effect])
     scene_set = dict(DEMO_SET if scene_set is None else scene_set)
-    inv = {"budget": int(budget), "workers": 2, "seed": 0, "levels": 16, **(inversion or {})}
+    inv = {"budget": int(budget), "workers": 2, "seed": 0, **(inversion or {})}
     dia = {"enabled": True, "alpha": 0.01, **(diagnosis or {})}
     settings = {"effects": effects, "seed": seed, "set": scene_set, "inversion": inv,
                 "diagnosis": dia,
