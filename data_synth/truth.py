@@ -180,6 +180,8 @@ def simulate(scene: Scene, mesh: tuple[int, int, int] | None = None) -> Truth:
                   mesh_cells=[len(np.unique(m.points[:, a])) - 1 for a in range(3)])
     if "force" in out:
         record["lift_force_N_max"] = float(np.abs(out["force"]).max())
+        # the load cell's series, so that the dataset writer need not solve the truth again
+        record["force_N"] = np.asarray(out["force"], float).tolist()
     return Truth(times=np.asarray(scene.times, float), points=m.points[None] + u,
                  triangles=m.boundary_triangles(), X_ref=m.points.copy(), pins=pins,
                  pin_normals=_pin_normals(fm, u, true_pin_material(scene)),
