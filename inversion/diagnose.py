@@ -122,6 +122,7 @@ class _Evaluator:
         self.fixed = dict(fixed)
         self.executor = executor
         self.count = 0
+        self.failed = 0
         self.last_error: str | None = None
 
     def batch(self, params_list: Sequence[Mapping[str, float]]) -> list[np.ndarray | None]:
@@ -134,6 +135,7 @@ class _Evaluator:
                     out[i] = self.obs.residuals(self.simulate(p))
                 except Exception as exc:  # noqa: BLE001 - a failed simulation is a None
                     self.last_error = f"{type(exc).__name__}: {exc}"
+                    self.failed += 1
             return out
         for o in self.executor.run(jobs):
             if o.ok:
@@ -141,8 +143,10 @@ class _Evaluator:
                     out[o.key] = self.obs.residuals(o.value)
                 except Exception as exc:  # noqa: BLE001
                     self.last_error = f"{type(exc).__name__}: {exc}"
+                    self.failed += 1
             else:
                 self.last_error = o.error
+                self.failed += 1
         return out
 
 
@@ -410,7 +414,8 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
         h = cheap_pts[j][1]
         for m_, k in enumerate(ci):
             rk = res[off + m_]
-            Jn[:, k] = 0.0 if rk is None else (rk * scale - r1) / h[k]
+            if rk is not None:  # a failed point keeps the column it had
+                Jn[:, k] = (rk * scale - r1) / h[k]
         if ei:
             se = s_[ei]
             if se @ se > 0:
@@ -576,7 +581,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                       f"(chi2/dof {chi2_0 / dof_0:.3g}, p = {tests0['p_chi2']:.2g}; "
                       f"lag-1 autocorrelation {tests0['autocorrelation']:.3f}, "
                       f"p = {tests0['p_structure']:.2g}); nothing changed",
-                      {"before": tests0, "noise": noise})
+                      {"before": tests0, "noise": noise,
+                       "failed_simulations": ev.failed, "last_failure": ev.last_error})
         d.arrays = {**arrays, "residual_after": r.copy()}
         return d
 
@@ -745,6 +751,7 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
     d = Diagnosis(verdict, alpha, chi2_0, dof_0, chi2_cur, dof_cur, sig_rep, sig_est, loc,
                   ranking, found, base, current, ev.count, msg,
                   {"before": tests0, "after": tests_cur, "skipped": skipped, "noise": noise,
-                   "without_pins": without})
+                   "without_pins": without, "failed_simulations": ev.failed,
+                   "last_failure": ev.last_error})
     d.arrays = {**arrays, "residual_after": r_cur.copy()}
     return d
