@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Iterator
 
 from softscope.errors import InputError, SoftscopeError
+from softscope.jsonio import default as _jsonio_default
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -57,20 +58,10 @@ class Context:
     def emit(self, result: Any, text: str | None = None) -> None:
         self._emitted.append(result)
         if self.json:
-            print(json.dumps(result, indent=2, default=_json_default))
+            print(json.dumps(result, indent=2, default=_jsonio_default))
         elif not self.quiet:
             print(text if text is not None else json.dumps(result, indent=2,
-                                                           default=_json_default))
-
-
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    return str(obj)
+                                                           default=_jsonio_default))
 
 
 class _ArgumentParser(argparse.ArgumentParser):

@@ -29,6 +29,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from softscope.errors import ComputationError, InputError, SoftscopeError
+from softscope.jsonio import default as json_default
 
 __all__ = ["RunResult", "run", "STAGES", "load_run"]
 
@@ -65,20 +66,10 @@ def digest(*items: Any) -> str:
     return h.hexdigest()
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return str(obj)
-
-
 def _write_json(path: Path, doc: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(json.dumps(doc, indent=2, default=_jsonable))
+        tmp.write_text(json.dumps(doc, indent=2, default=json_default))
         os.replace(tmp, path)
     except OSError as exc:
         raise InputError(f"{path}: cannot write ({exc.strerror or exc}); check the output "

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from softscope.errors import InputError
+from softscope.jsonio import default as json_default
 
 NAME = "invert"
 HELP = "identify the experiment's unknown parameters from tracked pin trajectories"
@@ -381,16 +382,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         "journal": str(journal),
         "inversion": res.to_dict(trials=False),
     }
-    (out / RESULT).write_text(json.dumps(doc, indent=2, default=_default, allow_nan=False))
+    (out / RESULT).write_text(json.dumps(doc, indent=2, default=json_default, allow_nan=False))
     return doc
-
-
-def _default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    return str(obj)
 
 
 def _fmt_params(params: dict[str, Any] | None) -> str:

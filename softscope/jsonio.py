@@ -1,0 +1,20 @@
+"""JSON output of numpy values: the one ``default=`` hook every softscope writer uses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+
+def default(obj: Any) -> Any:
+    """``json.dumps(..., default=default)``: arrays as lists, numpy scalars as Python
+    numbers, paths and anything else as text."""
+    import numpy as np
+
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return str(obj)
