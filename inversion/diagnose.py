@@ -562,10 +562,9 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         p_chi2 = float(stats.chi2.sf(chi2, dof))
         R = split_pins(res)
         rho, p_struct = structure_statistic(R) if R is not None else (0.0, 1.0)
-        # structure alone raises the alarm only when the sigmas are taken as white noise;
-        # with a systematic share (smooth by nature) it must come with a chi2 excess
-        alarm = p_chi2 < alpha / 2 or (p_struct < alpha / 2 and
-                                       (systematic == 0 or chi2 > dof))
+        # the structure test's null is white noise: with a systematic share (errors smooth
+        # in space and time by nature) it is reported, and the chi2 test alone decides
+        alarm = p_chi2 < alpha / 2 or (p_struct < alpha / 2 and systematic == 0)
         return alarm, chi2, dof, {"p_chi2": p_chi2, "autocorrelation": rho,
                                   "p_structure": p_struct}
 
