@@ -370,13 +370,16 @@ def run(experiment: str | Path, left: str | Path | None = None,
     inv_opts = {"budget": budget, "seed": seed, "mesh": list(mesh) if mesh else None,
                 "levels": levels, "batch": inv.batch}
     key = digest("invert", __version__, exp_path, traj, force or "no-force", inv_opts)
+    prev_invert = dict(man.record("invert"))   # before stage() marks it running
 
     def do_invert() -> None:
         from softscope.commands.invert import JOURNAL, invert
 
-        rec = man.record("invert")
         journal = idir / JOURNAL
-        resume = journal.exists() and rec.get("key") == key
+        # the journal continues only the run of the same inputs (a killed one); a journal
+        # of other inputs (a new video, budget, ...) is stale and removed
+        resume = (journal.exists() and prev_invert.get("key") == key
+                  and "invert" not in redo_set)
         if journal.exists() and not resume:
             shutil.rmtree(idir)  # a stale run of other inputs
         if resume:

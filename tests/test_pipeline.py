@@ -93,6 +93,19 @@ def test_a_changed_option_redoes_only_what_depends_on_it(run_dir, tmp_path):
     assert res.diagnosis["alpha"] == 0.05
 
 
+def test_new_tracks_restart_the_inversion_with_a_fresh_journal(run_dir, tmp_path):
+    """A changed input of the inversion (new tracks: here the last frame's rows removed
+    from trajectories.csv) makes the old journal stale: it is removed, not resumed."""
+    out = _copy(run_dir, tmp_path)
+    traj = out / "track" / "trajectories.csv"
+    lines = traj.read_text().splitlines()
+    traj.write_text("\n".join(lines[:-19]) + "\n")     # the last frame not seen
+    res = _pipeline(out)
+    assert not res.stages["invert"]["cached"]
+    doc = json.loads((out / "invert" / "result.json").read_text())
+    assert doc["resumed"] is False and doc["inputs"]["n_missing"] >= 19
+
+
 def test_kill_minus_nine_during_the_inversion_then_the_same_command(run_dir, tmp_path):
     """The run is killed with SIGKILL while simulations are running; the same command then
     continues: no completed simulation is run again, the run finishes."""
