@@ -35,6 +35,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from softscope.errors import ComputationError, InputError
+from softscope.jsonio import default as json_default
 
 NAME = "diagnose"
 HELP = "decide whether the fit's misfit is noise or missing physics; name, model and refit it"
@@ -536,7 +537,7 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         simulated_base=sim_base, simulated_final=sim_final,
         residual_before=full(d.arrays["residual_before"]),
         residual_after=full(d.arrays["residual_after"]))
-    (out / DIAGNOSIS).write_text(json.dumps(_clean(doc), indent=2, default=_default,
+    (out / DIAGNOSIS).write_text(json.dumps(_clean(doc), indent=2, default=json_default,
                                             allow_nan=False))
     return doc
 
@@ -554,16 +555,6 @@ def _clean(x: Any) -> Any:
     if isinstance(x, float) and not np.isfinite(x):
         return None
     return x
-
-
-def _default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return str(obj)
 
 
 def run(args: argparse.Namespace, ctx: Any) -> int:
