@@ -155,7 +155,7 @@ def test_cli_reports_bad_inputs_in_one_line(cases, tmp_path):
     bad.write_text(json.dumps({"parameters": {"E_b": {"value": 1e5}}}))
     for args, needle in (
             (["--fit", str(bad)], "parameters.E_a.value"),
-            (["--fit", str(tmp_path / "nope.json")], "file not found"),
+            (["--fit", str(tmp_path / "nope.json")], "nope.json: no such inversion result"),
             (["--fit", str(run / "invert" / "result.json"), "--exclude", "warp_drive"],
              "unknown candidate effect"),
             (["--fit", str(run / "invert" / "result.json"), "--alpha", "0.7"],

@@ -270,12 +270,9 @@ def load_cameras(path: str | Path) -> tuple[Camera, Camera]:
         if len(cams_g) < 2:
             raise InputError(f"{path}: expected two cameras (left, right), found {len(cams_g)}")
         return cams_g[0], cams_g[1]
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: calibration file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not a JSON calibration file: {exc}") from None
+    from calibration.boards import read_json
+
+    doc = read_json(path, "calibration file")
     cams: Any = doc.get("cameras", doc) if isinstance(doc, dict) else doc
     try:
         if isinstance(cams, dict):

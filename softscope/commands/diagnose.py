@@ -293,12 +293,9 @@ class RoutingExecutor:
 
 # --------------------------------------------------------------------------- helpers
 def _read_fit(path: Path, space) -> tuple[dict[str, float], dict[str, Any]]:
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found (the inversion's result.json)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not a JSON file: {exc}") from None
+    from calibration.boards import read_json
+
+    doc = read_json(Path(path), "inversion result (result.json of softscope invert)")
     params = doc.get("parameters") if isinstance(doc, dict) else None
     if not isinstance(params, dict):
         raise InputError(f"{path}: no 'parameters' object: is it an inversion result.json?")
