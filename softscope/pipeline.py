@@ -236,7 +236,7 @@ def run(experiment: str | Path, left: str | Path | None = None,
         if not p.exists():
             raise InputError(f"{p}: {side} video not found")
     if force is None:
-        force = exp.force_path(exp_path) if hasattr(exp, "force_path") else None
+        force = exp.force_path(exp_path)
     force = Path(force) if force is not None else None
     if force is not None and not force.exists():
         raise InputError(f"{force}: load-cell force CSV not found")

@@ -38,8 +38,7 @@ def _copy(run_dir: Path, tmp_path: Path) -> Path:
 def _pipeline(out: Path, **kw):
     from softscope.pipeline import run
 
-    data = out.parent / "data" if (out.parent / "data").exists() else \
-        Path(json.loads((out / "run.json").read_text())["inputs"]["experiment"]).parent
+    data = _data(out)
     return run(data / "experiment.toml", out=out, truth=data / "truth.json",
                **{**_run_fixture.RUN_OPTIONS, **kw})
 
