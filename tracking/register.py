@@ -85,6 +85,39 @@ class Registration:
                 "residual_mm": self.residual_mm, "details": self.details}
 
 
+def apply_actuator_roll(Z: np.ndarray, X: np.ndarray, actuator_x: float) -> np.ndarray:
+    """Apply the roll rule of :func:`register_clamped` to a record already in the specimen
+    frame: rotate about the pin row (the x axis through the pins' median y, z) so that the
+    principal direction of motion of the pins nearest the actuator is +z.
+
+    A model of what the tracker reports: a simulation (true specimen frame) passed through
+    it carries the same roll as tracked trajectories, so that the pins' real sideways
+    motion beside the actuator (the width contracts as the beam stretches) does not read
+    as a misfit. ``Z`` (F, P, 3) mm, frame 0 the reference; ``X`` (P, 3) material
+    coordinates; returns a rotated copy (``Z`` itself when nothing moved).
+    """
+    P = len(X)
+    k = max(1, min(3, P // 6))
+    act = np.argsort(np.abs(X[:, 0] - actuator_x))[:k]
+    D = (Z[:, act] - Z[0, act][None]).reshape(-1, 3)
+    D = D[np.isfinite(D).all(1)]
+    if len(D) < 2:
+        return Z
+    nrm = np.linalg.norm(D, axis=1)
+    if nrm.max() < 1e-9:
+        return Z
+    _, _, vt = np.linalg.svd(D, full_matrices=False)
+    d = vt[0] * np.sign(vt[0] @ D[np.argmax(nrm)])
+    th = np.arctan2(d[1], d[2])
+    c, s = np.cos(th), np.sin(th)
+    y0, z0 = float(np.median(X[:, 1])), float(np.median(X[:, 2]))
+    out = Z.copy()
+    dy, dz = Z[..., 1] - y0, Z[..., 2] - z0
+    out[..., 1] = y0 + c * dy - s * dz
+    out[..., 2] = z0 + s * dy + c * dz
+    return out
+
+
 def registration_function(Y: np.ndarray, registration: Registration):
     """A function of the 6 nuisance parameters returning the registered points.
 

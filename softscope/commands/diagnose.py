@@ -36,6 +36,7 @@ import numpy as np
 
 from softscope.errors import ComputationError, InputError
 from softscope.jsonio import default as json_default
+from tracking.register import apply_actuator_roll as _roll_to_actuator
 
 NAME = "diagnose"
 HELP = "decide whether the fit's misfit is noise or missing physics; name, model and refit it"
@@ -81,32 +82,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 # --------------------------------------------------------------------------- the model
-def _roll_to_actuator(Z: np.ndarray, X: np.ndarray, actuator_x: float) -> np.ndarray:
-    """Apply the tracker's roll rule (tracking.register.register_clamped): rotate about the
-    pin row (x axis through the pins' median y, z) so that the principal direction of
-    motion of the pins nearest the actuator is +z."""
-    P = len(X)
-    k = max(1, min(3, P // 6))
-    act = np.argsort(np.abs(X[:, 0] - actuator_x))[:k]
-    D = (Z[:, act] - Z[0, act][None]).reshape(-1, 3)
-    D = D[np.isfinite(D).all(1)]
-    if len(D) < 2:
-        return Z
-    nrm = np.linalg.norm(D, axis=1)
-    if nrm.max() < 1e-9:
-        return Z
-    _, _, vt = np.linalg.svd(D, full_matrices=False)
-    d = vt[0] * np.sign(vt[0] @ D[np.argmax(nrm)])
-    th = np.arctan2(d[1], d[2])
-    c, s = np.cos(th), np.sin(th)
-    y0, z0 = float(np.median(X[:, 1])), float(np.median(X[:, 2]))
-    out = Z.copy()
-    dy, dz = Z[..., 1] - y0, Z[..., 2] - z0
-    out[..., 1] = y0 + c * dy - s * dz
-    out[..., 2] = z0 + s * dy + c * dz
-    return out
-
-
 def _midpoint(cams, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
     """Midpoint triangulation of pixel pairs (N, 2) through two cameras."""
     o1, d1 = cams[0].rays(uv_l)
