@@ -139,3 +139,33 @@ def test_fe_truth_occluded_pin_resumes_with_its_id(fe, tmp_path):
     assert int(np.argmin(d)) == pin and d[pin] < 0.5
     frac, swaps = _ids(res, truth)
     assert swaps == 0 and frac >= 0.999 - n / (2 * proj.shape[0] * proj.shape[1])
+
+
+def test_fe_truth_registration_refined_against_a_coarser_simulation(fe):
+    """What the pipeline does after the fit (tracking.register.refine_registration): the
+    roll the actuator rule put in is taken out using the fitted simulation's own
+    actuator-pin direction, and pitch, yaw and translation are refined against the
+    simulation in the frames near rest. The simulation here is a different, coarser mesh
+    (40 x 6 x 4 against the truth's 100 x 10 x 4) at moduli 5 % and 20 % off, as an
+    imperfect fit gives: the registered error comes down to the stereo (camera-frame)
+    error, the issue's 0.03 mm."""
+    from data_synth.scenes import scene_from_name
+    from data_synth.truth import problem_from_scene
+    from fem.forward import ForwardModel
+    from tracking.register import refine_registration
+
+    ds, truth, res = fe
+    T = np.asarray(truth["pins_mm"])
+    scene = scene_from_name("experiment-beam", {"fps": 10.0})
+    model = ForwardModel(problem_from_scene(scene, mesh=(40, 6, 4)))
+    p = truth["params"]
+    S = model({"E_b": 1.05 * p["E_b"], "E_a": 0.8 * p["E_a"]})["pins"]
+    X = T[0]                                  # material = rest (no gravity in this truth)
+    sig = np.sqrt(np.einsum("fpii->fpi", res.cov))
+    Z, info = refine_registration(res.X, S, X, 50.0, np.asarray(truth["lift_mm"]), sig)
+    rms = lambda A: float(np.sqrt(np.nanmean(np.sum((A - T) ** 2, -1))))  # noqa: E731
+    cam = rms(res.Y)
+    # measured: 0.118 mm registered, 0.031 mm refined, camera frame 0.030 mm; roll -0.53 deg
+    assert -0.65 < info["roll_deg"] < -0.35, info
+    assert rms(Z) < 1.1 * cam and rms(Z) < 0.035, (rms(Z), cam, rms(res.X))
+    assert info["rest_rms_after_mm"] < info["rest_rms_before_mm"], info

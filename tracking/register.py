@@ -85,6 +85,37 @@ class Registration:
                 "residual_mm": self.residual_mm, "details": self.details}
 
 
+def actuator_roll_angle(Z: np.ndarray, X: np.ndarray, actuator_x: float) -> float:
+    """The roll (rad, about +x) that :func:`apply_actuator_roll` takes out of ``Z``: the
+    angle, seen along the pin row, between +z and the principal direction of motion of the
+    pins nearest the actuator (0 when they did not move)."""
+    P = len(X)
+    k = max(1, min(3, P // 6))
+    act = np.argsort(np.abs(np.asarray(X, float)[:, 0] - actuator_x))[:k]
+    D = (Z[:, act] - Z[0, act][None]).reshape(-1, 3)
+    D = D[np.isfinite(D).all(1)]
+    if len(D) < 2:
+        return 0.0
+    nrm = np.linalg.norm(D, axis=1)
+    if nrm.max() < 1e-9:
+        return 0.0
+    _, _, vt = np.linalg.svd(D, full_matrices=False)
+    d = vt[0] * np.sign(vt[0] @ D[np.argmax(nrm)])
+    return float(np.arctan2(d[1], d[2]))
+
+
+def rotate_about_pin_row(Z: np.ndarray, X: np.ndarray, angle: float) -> np.ndarray:
+    """``Z`` (..., 3) rotated by ``angle`` (rad) about the x axis through the pins' median
+    (y, z) in material coordinates ``X`` (P, 3); a rotated copy."""
+    c, s = np.cos(angle), np.sin(angle)
+    y0, z0 = float(np.median(X[:, 1])), float(np.median(X[:, 2]))
+    out = np.array(Z, float, copy=True)
+    dy, dz = Z[..., 1] - y0, Z[..., 2] - z0
+    out[..., 1] = y0 + c * dy - s * dz
+    out[..., 2] = z0 + s * dy + c * dz
+    return out
+
+
 def apply_actuator_roll(Z: np.ndarray, X: np.ndarray, actuator_x: float) -> np.ndarray:
     """Apply the roll rule of :func:`register_clamped` to a record already in the specimen
     frame: rotate about the pin row (the x axis through the pins' median y, z) so that the
@@ -95,27 +126,81 @@ def apply_actuator_roll(Z: np.ndarray, X: np.ndarray, actuator_x: float) -> np.n
     motion beside the actuator (the width contracts as the beam stretches) does not read
     as a misfit. ``Z`` (F, P, 3) mm, frame 0 the reference; ``X`` (P, 3) material
     coordinates; returns a rotated copy (``Z`` itself when nothing moved).
+
+    The inverse, given a fitted simulation ``S`` in the true specimen frame: tracked
+    trajectories ``Z`` are brought into that frame by
+    ``rotate_about_pin_row(Z, X, -actuator_roll_angle(S, X, actuator_x))``
+    (:func:`refine_roll`).
     """
-    P = len(X)
-    k = max(1, min(3, P // 6))
-    act = np.argsort(np.abs(X[:, 0] - actuator_x))[:k]
-    D = (Z[:, act] - Z[0, act][None]).reshape(-1, 3)
-    D = D[np.isfinite(D).all(1)]
-    if len(D) < 2:
+    th = actuator_roll_angle(Z, X, actuator_x)
+    if th == 0.0:
         return Z
-    nrm = np.linalg.norm(D, axis=1)
-    if nrm.max() < 1e-9:
-        return Z
-    _, _, vt = np.linalg.svd(D, full_matrices=False)
-    d = vt[0] * np.sign(vt[0] @ D[np.argmax(nrm)])
-    th = np.arctan2(d[1], d[2])
-    c, s = np.cos(th), np.sin(th)
-    y0, z0 = float(np.median(X[:, 1])), float(np.median(X[:, 2]))
-    out = Z.copy()
-    dy, dz = Z[..., 1] - y0, Z[..., 2] - z0
-    out[..., 1] = y0 + c * dy - s * dz
-    out[..., 2] = z0 + s * dy + c * dz
-    return out
+    return rotate_about_pin_row(Z, X, th)
+
+
+def refine_roll(Z: np.ndarray, S: np.ndarray, X: np.ndarray, actuator_x: float
+                ) -> tuple[np.ndarray, float]:
+    """Tracked trajectories ``Z`` (registered with the actuator roll rule) moved into the
+    frame of a fitted simulation ``S`` (F, P, 3, the true specimen frame of the model).
+
+    The rule set the actuator pins' direction of motion to exactly +z; in the fitted
+    simulation it is tilted by ``actuator_roll_angle(S)`` (the width contracting as the
+    beam stretches moves edge pins sideways), so the record is rolled back by that angle.
+    Returns the refined trajectories and the roll applied (rad).
+    """
+    th = -actuator_roll_angle(np.asarray(S, float), X, actuator_x)
+    return rotate_about_pin_row(np.asarray(Z, float), X, th), th
+
+
+def refine_registration(Z: np.ndarray, S: np.ndarray, X: np.ndarray, actuator_x: float,
+                        lift: np.ndarray, sigma: np.ndarray | None = None,
+                        near_rest: float = 0.1) -> tuple[np.ndarray, dict]:
+    """Tracked trajectories ``Z`` (F, P, 3; registered by :func:`register_clamped`) moved
+    into the frame of a fitted simulation ``S`` (F, P, 3, the model's specimen frame): the
+    registration's 6 nuisance parameters refined against the simulated state.
+
+    1. roll (about the pin row): :func:`refine_roll`, from the actuator pins' direction of
+       motion in ``S`` (what the tracker took as exactly +z);
+    2. pitch, yaw and translation: least squares of ``Z`` against ``S`` over the frames near
+       rest (``lift <= near_rest * max(lift)``), where a simulation is nearly exact
+       whatever its mesh (small strains) yet still carries any sag the model has
+       (gravity), which the tracker's clamp condition had to leave free.
+
+    ``sigma`` (F, P, 3) weights the residuals (NaN / missing: unit weight). Returns the
+    refined trajectories and a dict of what was applied (degrees, mm) and the RMS of
+    ``Z - S`` over the near-rest frames before and after.
+    """
+    Z = np.asarray(Z, float)
+    S = np.asarray(S, float)
+    X = np.asarray(X, float)
+    lift = np.abs(np.asarray(lift, float))
+    if Z.shape != S.shape or Z.ndim != 3 or len(lift) != len(Z):
+        raise InputError(f"refine_registration: trajectories {Z.shape}, simulation "
+                         f"{S.shape} and {len(lift)} lifts do not match")
+    Z1, roll = refine_roll(Z, S, X, actuator_x)
+    rest = lift <= near_rest * max(float(lift.max()), 1e-12)
+    ok = np.isfinite(Z1).all(-1) & np.isfinite(S).all(-1) & rest[:, None]
+    w = np.ones_like(Z1) if sigma is None else 1.0 / np.where(
+        np.isfinite(sigma) & (np.asarray(sigma) > 0), sigma, 1.0)
+    c0 = X.mean(0)
+
+    def moved(q: np.ndarray, A: np.ndarray) -> np.ndarray:
+        return (A - c0) @ rodrigues(np.r_[0.0, q[:2]]).T + c0 + q[2:]
+
+    def resid(q: np.ndarray) -> np.ndarray:
+        return ((moved(q, Z1) - S) * w)[ok].ravel()
+
+    before = float(np.sqrt(np.mean(np.sum((Z - S)[ok] ** 2, -1)))) if ok.any() else float("nan")
+    q = np.zeros(5)
+    if ok.sum() >= 3 and len(np.unique(np.where(ok)[1])) >= 3:
+        q = least_squares(resid, q, method="lm").x
+    Z2 = moved(q, Z1)
+    after = float(np.sqrt(np.mean(np.sum((Z2 - S)[ok] ** 2, -1)))) if ok.any() else float("nan")
+    info = {"roll_deg": float(np.degrees(roll)), "pitch_deg": float(np.degrees(q[0])),
+            "yaw_deg": float(np.degrees(q[1])), "translation_mm": [float(v) for v in q[2:]],
+            "near_rest_frames": int(rest.sum()), "rest_rms_before_mm": before,
+            "rest_rms_after_mm": after}
+    return Z2, info
 
 
 def registration_function(Y: np.ndarray, registration: Registration):
@@ -331,7 +416,8 @@ def register_clamped(Y: np.ndarray, info: ExperimentInfo, camera_centres: np.nda
     desc = (f"clamps at {zone_desc}: zero displacement and slope at the clamp; roll from the "
             f"actuator's direction of motion at x={info.actuator_x:g} mm "
             f"({travel:.1f} mm travel); x = 0 end from the cameras' side")
-    details = {"zone_residual_rms_mm": zone_rms, "actuator_angle_deg": ang,
+    details = {"roll_from": "actuator", "actuator_x_mm": float(info.actuator_x),
+               "zone_residual_rms_mm": zone_rms, "actuator_angle_deg": ang,
                "actuator_travel_mm": travel, "dof": int(round(dof)),
                "frame0_rms_from_material_mm": float(np.sqrt(np.mean(np.sum((Z0 - Xs) ** 2, 1)))),
                "frame0_max_sag_mm": float(np.min(Z0[:, 2] - Xs[:, 2]))}
