@@ -359,6 +359,7 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
     radius = 0.25
     it = 0
     fails = 0
+    moved = False
 
     def fd_points(x1, p1, idx):
         h = co.fd_steps(x1)
@@ -400,7 +401,10 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
                 best = (j, r1, c1)
         if best is None or best[2] >= chi2:
             fails += 1
-            radius *= 0.25
+            # the next try a quarter of the full step just tried (not of the radius: a step
+            # well inside it would be tried again unchanged)
+            used = float(np.max(np.abs(trial[0][0] - x) / (co.hi - co.lo)))
+            radius = max(min(radius, used), 1e-6) * 0.25
             say(f"  step {it}: no decrease (chi2 {chi2:.6g}" +
                 (f" -> {best[2]:.6g})" if best else ")"))
             if fails >= 2:
@@ -425,19 +429,63 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
         gain = chi2 - c1
         say(f"  step {it}: chi2 {chi2:.6g} -> {c1:.6g} at "
             + ", ".join(f"{n}={p1[n]:.4g}" for n in co.names if n not in cheap
-                        or n in ("model_error_scale", "pin_height", "camera_dt")))
+                        or n.startswith("model_error_scale")
+                        or n in ("pin_height", "camera_dt")))
         x, params, r, J, chi2 = x1, p1, r1, Jn, c1
+        moved = True
         if j == 0:
             radius = min(1.0, radius * 2)
         if gain < 1e-3 * chi2 + 0.05:
             break
-    if ei and it > 0:
+    if ei and moved:  # (not moved: the Jacobian given is still the one at this point)
         pts, h = fd_points(x, params, ei)
         res = ev.batch(pts)
         for m_, k in enumerate(ei):
             if res[m_] is not None:
                 J[:, k] = (res[m_] * scale - r) / h[k]
     return params, r, J, chi2, it
+
+
+def _scan_refit(ev: _Evaluator, co: _Coords, c: Candidate, current: Mapping[str, float],
+                r: np.ndarray, J: np.ndarray, scale: np.ndarray, max_iter: int, say,
+                cheap: Sequence[str], chi2_ref: float, fractions=(0.1, 0.25, 0.5)):
+    """A one-parameter candidate whose response is far from linear at its null: evaluate
+    it at a few values across its range (the base parameters where they are), adjust the
+    base parameters linearly (``J`` at ``current``) at each, and refit by Gauss-Newton from
+    the best value if it beats ``chi2_ref``. Returns None, or a dict (params, r, J, chi2,
+    scan: the values tried with their linearly adjusted chi2)."""
+    q = c.parameters[0]
+    far = q.upper if abs(q.upper - q.null) >= abs(q.lower - q.null) else q.lower
+    vals = [q.null + f * (far - q.null) for f in fractions]
+    say(f"  {c.name}: not linear at the null; scanning {q.name} = "
+        + ", ".join(f"{v:.3g}" for v in vals))
+    res = ev.batch([{**current, q.name: v} for v in vals])
+    Q, _ = np.linalg.qr(J)
+    tried = []
+    for v, rv in zip(vals, res):
+        if rv is None:
+            tried.append({"value": v, "chi2": None})
+            continue
+        rs = rv * scale
+        e = rs - Q @ (Q.T @ rs)  # after the best linear adjustment of the base parameters
+        tried.append({"value": v, "chi2": float(e @ e), "_r": rs})
+    ok = [t for t in tried if t["chi2"] is not None]
+    scan = [{"value": t["value"], "chi2_adjusted": t["chi2"]} for t in tried]
+    if not ok:
+        return {"params": None, "chi2": np.inf, "scan": scan}
+    t = min(ok, key=lambda t: t["chi2"])
+    if t["chi2"] >= chi2_ref:
+        return {"params": None, "chi2": np.inf, "scan": scan}
+    # start at the best value with the base where it is; the first step moves the base by
+    # the linear adjustment; the effect's column is the secant from the null
+    start = {**current, q.name: t["value"]}
+    rs = t["_r"]
+    sec = (rs - r) / (t["value"] - q.null)
+    Jfull = np.hstack([J, sec[:, None]])
+    st = np.append(_lsq_step(J, rs), 0.0)
+    params, r_new, J_new, chi2_new, _ = _gauss_newton(ev, co, start, rs, Jfull, scale,
+                                                      max_iter, st, say, cheap)
+    return {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new, "scan": scan}
 
 
 def _noise_scale(r0: np.ndarray, observations: Observations, pins_block: str,
@@ -640,12 +688,22 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         # ---------------- refit the best few, accept by LR and BIC
         K = len(rows)
         best = None
+        excess = max(chi2_cur - dof_cur, 0.0)
         for i_row, row in enumerate(rows[:refit_top]):
             c = row["_c"]
+            rank_row = ranking[[x["effect"] for x in ranking].index(c.name)]
             if i_row and row["score"] < refit_ratio * rows[0]["score"]:
                 continue  # far behind the best: not worth a refit
             if row["unconfounded"] < 0.05 or row["score"] <= 0:
                 continue  # the base parameters can mimic it (or it is unphysical)
+            if best is not None and row["score"] < 0.5 * best[2]:
+                # its linearised drop is less than half of what the accepted one achieved
+                rank_row["refit_skipped"] = "its score is far below the drop already found"
+                continue
+            if row["score"] < 0.25 * excess:
+                # acceptance needs half the excess: its linearised drop is half of that
+                rank_row["refit_skipped"] = "its score cannot explain the misfit"
+                continue
             say(f"refitting with {c.name}")
             co = _Coords(space, current_names + [q.name for q in c.parameters], cands)
             start = {**current, **{q.name: q.null for q in c.parameters}}
@@ -655,14 +713,23 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                                                               scale, max_iter, st, say,
                                                               cheap)
             d_chi2 = chi2_cur - chi2_new
+            if c.one_sided and c.dim == 1 and d_chi2 < 0.5 * row["score"]:
+                # the response is far from linear at the null (the refit from there did
+                # not realise the score): scan the effect across its range, the base
+                # parameters adjusted linearly, and refit from the best value
+                scanned = _scan_refit(ev, co, c, current, r_cur, J_cur, scale, max_iter,
+                                      say, cheap, chi2_new)
+                rank_row["scan"] = scanned["scan"] if scanned else None
+                if scanned and scanned["chi2"] < chi2_new:
+                    params, r_new, J_new, chi2_new = (scanned["params"], scanned["r"],
+                                                      scanned["J"], scanned["chi2"])
+                    d_chi2 = chi2_cur - chi2_new
             crit = stats.chi2.ppf(1 - alpha / max(K, 1), c.dim)
             bic_gain = d_chi2 - c.dim * np.log(r_cur.size)
             # it must also explain at least half of the misfit beyond noise: a candidate
             # that only nibbles at a residual it cannot shape is not the missing physics
-            excess = max(chi2_cur - dof_cur, 0.0)
             row_ok = d_chi2 > crit and bic_gain > 0 and d_chi2 >= 0.5 * excess
-            ranking[[x["effect"] for x in ranking].index(c.name)].update(
-                refit_delta_chi2=float(d_chi2), refit_accepted=bool(row_ok))
+            rank_row.update(refit_delta_chi2=float(d_chi2), refit_accepted=bool(row_ok))
             if row_ok and (best is None or chi2_new < best[1]["chi2"]):
                 try:
                     cov = np.linalg.pinv(J_new.T @ J_new)

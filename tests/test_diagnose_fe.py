@@ -30,7 +30,7 @@ pytestmark = [pytest.mark.filterwarnings("ignore:This process .* is multi-thread
 #: cheap settings: 30 frames, 8 calibration views, supersampling 2, a small inversion
 #: budget; the inversion on its default 40 x 6 x 4 mesh and 32 lift levels (16 levels leave
 #: an interpolation error that reads as a second, spurious effect), the truth on the scene's
-#: 100 x 10 x 4, the discretisation correction on 80 x 10 x 4
+#: 100 x 10 x 4, the discretisation correction on 80 x 6 x 4 and 40 x 12 x 8
 SCENE_SET = {"fps": 10.0, "board.n_views": 8}
 MESH = (40, 6, 4)
 LEVELS = 32
@@ -108,9 +108,13 @@ def test_control_is_adequate_and_nothing_changes(cases):
     assert d["params_after"] == d["params_before"]
     with np.load(run / "diagnose" / "fit.npz") as f:
         assert np.array_equal(f["simulated_final"], f["simulated_base"])
-    # the discretisation correction was made and reported
-    assert d["model_error"]["refined_mesh"] == [80, 10, 4]
-    assert d["model_error"]["correction_rms_mm"] > 0
+    # the discretisation correction was made and reported: one refined mesh along the
+    # beam, one across it, each with its fitted factor
+    me = d["model_error"]
+    assert me["refined_meshes"] == [[80, 6, 4], [40, 12, 8]]
+    assert me["factors"] == ["model_error_scale_x", "model_error_scale_yz"]
+    assert all(me["correction_rms_mm"][k] > 0 for k in me["factors"])
+    assert all(0 <= d["params_after"][k] <= 3 for k in me["factors"])
 
 
 def test_pin_outside_the_library_is_unexplained_and_localised(cases):

@@ -5,12 +5,16 @@ re-simulates the base fit and runs :func:`inversion.diagnose.diagnose` on a mode
 the tracking pipeline reports (:class:`PipelineModel`):
 
 * the FE forward model of the experiment (the inversion's mesh), with a **discretisation
-  correction**: at the base fit the experiment is solved once more on a refined mesh; the
-  difference fine - coarse is the model-error estimate, added to every simulation times a
-  fitted factor ``model_error_scale`` (a nuisance parameter of the base model: 1 = the
-  refined mesh is exact, the data choose how far along the refinement direction the
-  continuum lies). Without it a control recording rendered from a finer truth mesh
-  false-alarms (the coarse mesh alone misses by ~0.3 mm, ten times the tracking noise);
+  correction**: at the base fit the experiment is solved once more on refined meshes, by
+  default one refined along the beam (twice the cells along x) and one across it (twice
+  the cells along y and z); each difference fine - coarse is a model-error direction, added
+  to every simulation times its own fitted factor (``model_error_scale_x``,
+  ``model_error_scale_yz``: nuisance parameters of the base model; 1 = that refinement is
+  exact, the data choose how far along each refinement direction the truth lies). Without
+  it a control recording rendered from a finer truth mesh false-alarms (the coarse mesh
+  alone misses by ~0.3 mm, ten times the tracking noise); with one factor for both
+  directions the demo's gravity fit was left at chi2/dof 1.75 (the x refinement of its
+  100 x 6 x 2 mesh moves the pins by 95 um rms, away from the recording's truth);
 * the **registration** the tracker applies: it fixes the roll about the pin row from the
   direction in which the pins next to the actuator move, taken as exactly +z. The
   simulation goes through the same rule, so that the pins' real sideways motion there
@@ -50,8 +54,11 @@ DIAGNOSIS = "diagnosis.json"
 FIT = "fit.npz"
 #: the registration refinement: a small rigid motion of the whole record (rad, mm)
 REGISTRATION = ("reg_rx", "reg_ry", "reg_rz", "reg_tx", "reg_ty", "reg_tz")
+#: the discretisation correction's factors: one per refined mesh (one mesh given:
+#: ``model_error_scale``; the default pair: along the beam, across it)
+MODEL_ERROR = ("model_error_scale", "model_error_scale_x", "model_error_scale_yz")
 #: parameters the observation model handles itself (not the FE model)
-OBSERVATION_PARAMETERS = ("model_error_scale", "pin_height", "camera_dt") + REGISTRATION
+OBSERVATION_PARAMETERS = MODEL_ERROR + ("pin_height", "camera_dt") + REGISTRATION
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -76,9 +83,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="local worker processes (default 2; 1 = in this process)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="a Dask scheduler (tcp://host:8786) to run the simulations on")
-    p.add_argument("--fine-mesh", metavar="NX,NY,NZ",
-                   help="the refined mesh of the discretisation correction (default: twice "
-                        "the cells along x, 5/3 across; 'none' to skip the correction)")
+    p.add_argument("--fine-mesh", metavar="NX,NY,NZ", nargs="+",
+                   help="the refined mesh(es) of the discretisation correction, each with "
+                        "its own fitted factor (default: two, twice the cells along x and "
+                        "twice the cells along y and z; 'none' to skip the correction)")
 
 
 # --------------------------------------------------------------------------- the model
@@ -98,14 +106,15 @@ def _midpoint(cams, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
 class PipelineModel:
     """``params -> {"pins": (F, P, 3) as the tracker reports them, "force": (F,)}``.
 
-    Picklable (the FE set-up is rebuilt once per process). ``correction`` (F, P, 3) mm is
-    the discretisation correction (times ``model_error_scale``); ``cameras`` the (left,
-    right) cameras in the specimen frame (for ``camera_dt``); ``actuator_x`` where the
-    tracker's roll rule looks. A parameter ``_mesh = 1`` returns the raw FE pins of the
-    refined mesh instead (``_mesh = 0``: of the coarse mesh, no correction or observation).
+    Picklable (the FE set-up is rebuilt once per process). ``corrections`` maps a factor's
+    name to a discretisation correction (F, P, 3) mm, added times that factor (default 1);
+    ``cameras`` the (left, right) cameras in the specimen frame (for ``camera_dt``);
+    ``actuator_x`` where the tracker's roll rule looks. A parameter ``_mesh = k >= 1``
+    returns the raw FE pins of the k-th refined mesh instead (``_mesh = 0``: of the coarse
+    mesh, no correction or observation).
     """
 
-    def __init__(self, problem, fine_problem=None, correction=None, cameras=None,
+    def __init__(self, problem, fine_problems=(), corrections=None, cameras=None,
                  actuator_x: float | None = None, normal_step_mm: float = 0.5):
         import dataclasses
 
@@ -121,23 +130,45 @@ class PipelineModel:
                                                                    (aux[2], aux[3])])]
         pins = np.concatenate([X] + aux)
         self.coarse = ForwardModel(dataclasses.replace(problem, pins=tuple(map(tuple, pins))))
-        self.fine = None if fine_problem is None else ForwardModel(fine_problem)
-        self.correction = None if correction is None else np.asarray(correction, float)
+        self.fine = [ForwardModel(f) for f in fine_problems]
+        self.corrections = {k: np.asarray(v, float) for k, v in (corrections or {}).items()}
         self.cameras = cameras
         self.actuator_x = actuator_x
         self._memo: dict[tuple, dict] = {}
 
-    def with_correction(self, correction) -> "PipelineModel":
-        new = PipelineModel.__new__(PipelineModel)
-        new.__dict__.update(self.__dict__)
-        new.correction = None if correction is None else np.asarray(correction, float)
-        new._memo = {}
-        return new
-
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_memo"] = {}
+        d["_moved"] = {}
         return d
+
+    def _following(self, which, fm, params):
+        """``fm`` (a ForwardModel), or, when the membrane is raised (``membrane_dz``), the
+        same model on a mesh with node planes on the raised membrane's faces, as the
+        recording's truth has them. On the fixed mesh a membrane moved into a thick cell
+        is smeared over it by the modulus blend (a 0.1 mm layer in a 1.5 mm cell is 7 % of
+        it: the stiff layer all but vanishes), and the response to the height is far from
+        the physical one."""
+        dz = float(params.get("membrane_dz", 0.0) or 0.0)
+        if dz == 0.0:
+            return fm
+        full = fm.parameters({k: v for k, v in params.items() if not k.startswith("_")})
+        cz, wz = full.get("C_z"), full.get("W_z")
+        if cz is None or wz is None:
+            return fm
+        key = (which, round(dz, 9), round(float(cz), 9), round(float(wz), 9))
+        cache = self.__dict__.setdefault("_moved", {})
+        if key not in cache:
+            import dataclasses
+
+            from fem.forward import ForwardModel
+
+            p = fm.problem
+            zb = tuple(p.z_breaks) + (cz - wz + dz, cz + wz + dz)
+            if len(cache) >= 6:
+                cache.pop(next(iter(cache)))
+            cache[key] = ForwardModel(dataclasses.replace(p, z_breaks=zb))
+        return cache[key]
 
     @staticmethod
     def fe_key(params) -> tuple:
@@ -152,7 +183,7 @@ class PipelineModel:
     def _fe(self, fe: dict) -> dict:
         key = self.fe_key(fe)
         if key not in self._memo:
-            self.remember(fe, self.coarse(fe), 8)
+            self.remember(fe, self._following("coarse", self.coarse, fe)(fe), 8)
         return self._memo[key]
 
     def __call__(self, params):
@@ -161,19 +192,20 @@ class PipelineModel:
         raw = params.pop("_raw", None)
         obs = {k: float(params.pop(k)) for k in OBSERVATION_PARAMETERS if k in params}
         if raw:
-            return {"raw": self.coarse(params)}
+            return {"raw": self._following("coarse", self.coarse, params)(params)}
         if mesh is not None and mesh >= 1:
-            if self.fine is None:
-                raise ComputationError("no refined mesh set up")
-            return {"pins": self.fine(params)["pins"]}
+            k = int(round(mesh)) - 1
+            if k >= len(self.fine):
+                raise ComputationError(f"no refined mesh {k + 1} set up")
+            return {"pins": self._following(k, self.fine[k], params)(params)["pins"]}
         out = self._fe(params)
         P = len(self.X)
         allp = out["pins"]
         S = allp[:, :P]
         if mesh is not None:
             return {"pins": S}
-        if self.correction is not None:
-            S = S + obs.get("model_error_scale", 1.0) * self.correction
+        for k, c in self.corrections.items():
+            S = S + obs.get(k, 1.0) * c
         h = obs.get("pin_height", 0.0)
         if h:
             tx = allp[:, P:2 * P] - allp[:, 2 * P:3 * P]
@@ -306,15 +338,22 @@ def _cameras_in_specimen_frame(calib: Path, observed: Path):
     return tuple(out)
 
 
-def _fine_mesh(text: str | None, mesh: Sequence[int]):
-    if text is not None and text.strip().lower() == "none":
-        return None
+def _fine_meshes(text: str | Sequence[str] | None, mesh: Sequence[int]
+                 ) -> list[tuple[int, int, int]]:
+    """The refined meshes of the discretisation correction: ``text`` one or more
+    ``NX,NY,NZ`` (a string with several separated by spaces, or a list), ``none`` for no
+    correction; default: the mesh refined along the beam (2 NX) and across it (2 NY, 2 NZ).
+    """
+    if isinstance(text, str):
+        text = text.split()
+    if text is not None and len(text) == 1 and text[0].strip().lower() == "none":
+        return []
     if text:
         from softscope.commands.invert import _mesh
 
-        return _mesh(text)
+        return [tuple(_mesh(t)) for t in text]
     nx, ny, nz = mesh
-    return (2 * nx, int(np.ceil(5 * ny / 3)), nz)
+    return [(2 * nx, ny, nz), (nx, 2 * ny, 2 * nz)]
 
 
 # --------------------------------------------------------------------------- the function
@@ -389,60 +428,82 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     mesh = tuple(model_doc.get("mesh") or ()) or None
     levels = int(model_doc.get("levels") or 32)
     problem = exp.to_problem(mesh=mesh, levels=levels)
-    fm_mesh = _fine_mesh(fine_mesh, problem.mesh)
-    fine_problem = None
-    if fm_mesh is not None:
-        import dataclasses
+    fm_meshes = _fine_meshes(fine_mesh, problem.mesh)
+    import dataclasses
 
-        fine_problem = dataclasses.replace(problem, mesh=tuple(fm_mesh), levels=12)
+    fine_problems = [dataclasses.replace(problem, mesh=tuple(m), levels=12) for m in fm_meshes]
+    # one factor per refined mesh: along the beam / across it for the default pair
+    if len(fm_meshes) == 1:
+        scale_names = ["model_error_scale"]
+    elif fine_mesh is None:
+        scale_names = ["model_error_scale_x", "model_error_scale_yz"]
+    else:
+        scale_names = [f"model_error_scale_{k + 1}" for k in range(len(fm_meshes))]
     sup, lifted = exp.supports()
     act = sup[lifted]
-    model = PipelineModel(problem, fine_problem, None, cameras,
+    model = PipelineModel(problem, fine_problems, None, cameras,
                           actuator_x=0.5 * (act.x_min + act.x_max))
+    # the factors are observation parameters: no FE solve of their own
+    obs_params = tuple(OBSERVATION_PARAMETERS) + tuple(n for n in scale_names
+                                                       if n not in OBSERVATION_PARAMETERS)
+
+    def corrections_at(fe_params) -> tuple[dict[str, np.ndarray] | None, str | None]:
+        """fine - coarse at these FE parameters, per refined mesh (the largest first),
+        and the error when a solve failed."""
+        order = sorted(range(len(fm_meshes)), key=lambda k: -int(np.prod(fm_meshes[k])))
+        jobs = [(k, {**fe_params, "_mesh": float(k + 1)}) for k in order]
+        jobs.append((-1, {**fe_params, "_mesh": 0.0}))
+        o = {x.key: x for x in rex.run(jobs)}
+        bad = [x.error for x in o.values() if not x.ok]
+        if bad:
+            return None, bad[0]
+        coarse = np.asarray(o[-1].value["pins"])
+        return {scale_names[k]: np.asarray(o[k].value["pins"]) - coarse
+                for k in range(len(fm_meshes))}, None
 
     ex_spec = scheduler if scheduler else ("serial" if workers == 1 else "processes")
     if isinstance(ex_spec, str) and scheduler and "://" not in ex_spec:
         ex_spec = f"tcp://{ex_spec}"
     timing = {}
-    correction = None
+    correction: dict[str, np.ndarray] | None = None
     pool = make_executor(model, ex_spec, n_workers=None if scheduler or workers == 1
                          else workers)
     rex = RoutingExecutor(model, pool)
     try:
-        if fine_problem is not None:
-            say(f"discretisation check: solving the base fit on the refined mesh "
-                f"{'x'.join(map(str, fm_mesh))} (and on {'x'.join(map(str, problem.mesh))})")
+        if fm_meshes:
+            say("discretisation check: solving the base fit on the refined mesh"
+                f"{'es' if len(fm_meshes) > 1 else ''} "
+                f"{', '.join('x'.join(map(str, m)) for m in fm_meshes)} (and on "
+                f"{'x'.join(map(str, problem.mesh))})")
             t1 = time.perf_counter()
-            outs = {o.key: o for o in rex.run([(0, {**base_fit, "_mesh": 1.0}),
-                                               (1, {**base_fit, "_mesh": 0.0})])}
-            if not (outs[0].ok and outs[1].ok):
-                raise ComputationError("the discretisation check failed: "
-                                       f"{outs[0].error or outs[1].error}")
-            correction = np.asarray(outs[0].value["pins"]) - np.asarray(outs[1].value["pins"])
+            correction, err = corrections_at(base_fit)
+            if correction is None:
+                raise ComputationError(f"the discretisation check failed: {err}")
             timing["refined_mesh"] = time.perf_counter() - t1
-        model.correction = correction
+        model.corrections = dict(correction or {})
         extra = [Real(n, -0.01, 0.01, unit="rad") for n in REGISTRATION[:3]] + \
             [Real(n, -0.5, 0.5, unit="mm") for n in REGISTRATION[3:]]
         fit0 = dict(base_fit) | {n: 0.0 for n in REGISTRATION}
         model_sigma = None
-        if correction is not None:
-            extra.append(Real("model_error_scale", 0.0, 3.0))
-            fit0["model_error_scale"] = 1.0
-            model_sigma = model_error_fraction * np.abs(correction)
+        if correction:
+            for n in scale_names:
+                extra.append(Real(n, 0.0, 3.0))
+                fit0[n] = 1.0
+            model_sigma = model_error_fraction * np.sqrt(sum(c ** 2
+                                                             for c in correction.values()))
         fit_space = Space(list(space.parameters) + extra)
 
         def refresh(params) -> bool:
-            """The correction remade at the parameters with the effect found."""
-            if correction is None:
+            """The corrections remade at the parameters with the effect found."""
+            if not correction:
                 return False
-            fe = {k: v for k, v in params.items() if k not in OBSERVATION_PARAMETERS}
+            fe = {k: v for k, v in params.items() if k not in obs_params}
             say("discretisation check again, with the effect on")
-            o = {x.key: x for x in rex.run([(0, {**fe, "_mesh": 1.0}),
-                                            (1, {**fe, "_mesh": 0.0})])}
-            if not (o[0].ok and o[1].ok):
+            new, _ = corrections_at(fe)
+            if new is None:
                 return False
-            model.correction = np.asarray(o[0].value["pins"]) - np.asarray(o[1].value["pins"])
-            refreshed.append(float(np.sqrt(np.mean(model.correction ** 2))))
+            model.corrections = new
+            refreshed.append({k: float(np.sqrt(np.mean(v ** 2))) for k, v in new.items()})
             return True
 
         refreshed: list[float] = []
@@ -450,13 +511,13 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         d = diagnose(model, obs, fit_space, fit0, candidates=cands, alpha=alpha,
                      lift=np.asarray(exp.load.lift_mm, float), executor=rex,
                      polish_base=4, max_iter=8, progress=say, model_sigma=model_sigma,
-                     systematic=systematic, cheap=OBSERVATION_PARAMETERS,
+                     systematic=systematic, cheap=obs_params,
                      refresh=refresh)
         timing["diagnosis"] = time.perf_counter() - t2
-        final_correction = model.correction
-        model.correction = correction  # the base fit as the diagnosis saw it
+        final_correction = model.corrections
+        model.corrections = dict(correction or {})  # the base fit as the diagnosis saw it
         sims = {o.key: o for o in rex.run([(0, d.params_before)])}
-        model.correction = final_correction
+        model.corrections = final_correction
         sims.update({o.key + 1: o for o in rex.run([(0, d.params_after)])})
     finally:
         rex.close()
@@ -478,16 +539,18 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     if wo:
         doc["moduli"]["without_pins"] = {"pins": wo["pins"],
                                          **{n: wo["params"][n] for n in space.names}}
-    doc["model_error"] = None if correction is None else {
-        "method": "defect correction: (refined - inversion mesh) at the base fit, times the "
-                  "fitted model_error_scale",
-        "mesh": list(problem.mesh), "refined_mesh": list(fm_mesh),
-        "correction_rms_mm": float(np.sqrt(np.mean(correction ** 2))),
-        "correction_max_mm": float(np.abs(correction).max()),
+    doc["model_error"] = None if not correction else {
+        "method": "defect correction: (refined - inversion mesh) at the base fit per refined "
+                  "mesh, each times its fitted factor",
+        "mesh": list(problem.mesh), "refined_meshes": [list(m) for m in fm_meshes],
+        "factors": scale_names,
+        "correction_rms_mm": {k: float(np.sqrt(np.mean(v ** 2)))
+                              for k, v in correction.items()},
+        "correction_max_mm": {k: float(np.abs(v).max()) for k, v in correction.items()},
         "model_sigma": f"{model_error_fraction:g} x |correction| in quadrature",
         "correction_rms_after_effects_mm": refreshed,
-        "model_error_scale": {"before": d.params_before.get("model_error_scale"),
-                              "after": d.params_after.get("model_error_scale")}}
+        "scale": {k: {"before": d.params_before.get(k), "after": d.params_after.get(k)}
+                  for k in scale_names}}
     doc["registration_refinement"] = {n: d.params_after.get(n) for n in REGISTRATION}
     doc["fe_solves"] = rex.solves
     doc["inputs"] = {"experiment": str(exp_path), "observed": str(obs_path),
