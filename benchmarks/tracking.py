@@ -180,6 +180,38 @@ def end_to_end(cams, info, left, right, truth: dict) -> dict:
     return out
 
 
+def refined(ds: Path, truth: dict, r: dict, mesh=(40, 6, 4)) -> None:
+    """The registration refined against a simulated state, as `softscope run` does after
+    the fit (tracking.register.refine_registration): here the simulation is the
+    experiment's FE model on a coarser mesh than the truth's, at the truth's parameters
+    (the pipeline uses its fitted ones)."""
+    from fem.forward import ForwardModel
+    from softscope.experiment import load_experiment
+    from tracking.register import refine_registration
+
+    exp = load_experiment(ds / "experiment.toml")
+    names = [u.name for u in exp.unknowns]
+    p = {k: float(v) for k, v in truth["params"].items() if k in names}
+    t = time.perf_counter()
+    S = ForwardModel(exp.to_problem(mesh=mesh, levels=16))(p)["pins"]
+    res = r["result"]
+    sig = np.sqrt(np.einsum("fpii->fpi", res.cov))
+    act_x = res_actuator_x(exp)
+    Z, info = refine_registration(res.X, S, exp.pins_X, act_x, np.asarray(exp.load.lift_mm),
+                                  sig)
+    T = np.asarray(truth["pins_mm"])
+    e = float(np.sqrt(np.nanmean(np.sum((Z - T) ** 2, -1))))
+    print(f"registration refined against the simulated state ({'x'.join(map(str, mesh))} "
+          f"mesh at the truth's {', '.join(p)}; roll {info['roll_deg']:+.3f} deg, "
+          f"{time.perf_counter() - t:.1f} s): 3D RMS {r['rms_3d_mm']:.4f} -> {e:.4f} mm")
+
+
+def res_actuator_x(exp) -> float:
+    from tracking.experiment import ExperimentInfo
+
+    return float(ExperimentInfo.from_experiment(exp).actuator_x)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, help="a 'softscope synth' folder (else one is rendered)")
@@ -323,6 +355,8 @@ def main() -> None:
                   f"left camera): 3D RMS {r3['rms_3d_mm']:.4f} mm, ID correct "
                   f"{r3['id_correct']:.4f}; frame: {r3['frame_defined_by']}")
             best = r3
+    if truth.get("truth_model") == "fem" and (ds / "experiment.toml").exists():
+        refined(ds, truth, best)
     print(f"tracking: rms_3d_mm={best['rms_3d_mm']:.4f} id_correct={best['id_correct']:.4f} "
           f"fps={sp['fps_cpu']:.0f}")
     if tmp is not None:

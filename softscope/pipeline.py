@@ -283,7 +283,18 @@ def run(experiment: str | Path, left: str | Path | None = None,
         t0 = time.time()
         man.set(name, key=key, status="running", started=t0)
         try:
-            fn()
+            try:
+                fn()
+            except OSError as exc:
+                # a full disk, a read-only folder, a file-size limit: name what was being
+                # written (a failed write on an open file carries no file name)
+                if isinstance(exc, (FileNotFoundError, IsADirectoryError, NotADirectoryError)):
+                    raise
+                what = exc.filename or ", ".join(str(p) for p in outputs) or str(out)
+                raise ComputationError(
+                    f"[{name}] cannot write {what}: {exc.strerror or exc} (check the free "
+                    "space and permissions of the output folder; the finished stages are "
+                    "kept, and the same command resumes from here)") from None
         except BaseException as exc:
             status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
             man.set(name, key=key, status=status, started=t0, wall_s=time.time() - t0,
@@ -528,6 +539,49 @@ def _export(exp: Any, exp_path: Path, traj: Path, inv_json: Path, diag_json: Pat
                         vertices_final=X[None] + pf["u"][idx][:, used])
     peak = int(np.argmax(np.asarray(exp.load.lift_mm, float)))
     write_mesh(fdir / "mesh_final.vtu", m, displacement=pf["u"][peak])
+    _refine_frame(exp, traj, pf["pins"], fdir)
+
+
+def _refine_frame(exp: Any, traj: Path, S: np.ndarray, fdir: Path) -> None:
+    """fit/trajectories_refined.csv and fit/registration_refined.json: the tracked
+    trajectories moved into the fitted model's specimen frame
+    (:func:`tracking.register.refine_registration`: the roll the tracker took from the
+    actuator pins' motion, corrected by the same pins' sideways motion in the fitted
+    simulation; pitch, yaw and translation against it near rest). Only for trajectories
+    registered by the actuator roll rule; otherwise the files are not written (stale
+    ones removed)."""
+    from softscope.commands.invert import frame_rule, read_trajectories
+    from tracking.experiment import ExperimentInfo
+    from tracking.register import refine_registration
+
+    csv_out, js_out = fdir / "trajectories_refined.csv", fdir / "registration_refined.json"
+    rule, why = frame_rule(traj)
+    act_x = ExperimentInfo.from_experiment(exp).actuator_x
+    if rule != "actuator-roll" or act_x is None:
+        for f in (csv_out, js_out):
+            f.unlink(missing_ok=True)
+        return
+    y, s = read_trajectories(traj, exp)
+    lift = np.asarray(exp.load.lift_mm, float)
+    Z, info = refine_registration(y, S, exp.pins_X, act_x, lift, s)
+    info["frame_defined_by"] = ("the tracker's registration (" + why + "), refined against "
+                                "the fitted simulation: roll from its actuator pins' "
+                                "direction of motion, pitch, yaw and translation from the "
+                                f"{info['near_rest_frames']} frames near rest")
+    with csv_out.open("w", newline="") as fh:
+        import csv
+
+        w = csv.writer(fh)
+        w.writerow(["frame", "time_s", "pin", "x_mm", "y_mm", "z_mm", "sx_mm", "sy_mm",
+                    "sz_mm"])
+        for f, t in enumerate(exp.frame_times):
+            for j, name in enumerate(exp.pins.pin_names):
+                if not np.isfinite(Z[f, j]).all():
+                    w.writerow([f, f"{t:.6f}", name] + [""] * 6)
+                    continue
+                w.writerow([f, f"{t:.6f}", name, *(f"{v:.4f}" for v in Z[f, j]),
+                            *(f"{v:.5f}" for v in s[f, j])])
+    _write_json(js_out, info)
 
 
 # --------------------------------------------------------------------------- result
@@ -594,6 +648,9 @@ def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
                              "sigma": (dia.get("sigma_after") or {}).get(k,
                                                                        params[k].get("sigma"))}
     doc["parameters"] = params
+    reg = read(out / "fit" / "registration_refined.json")
+    if reg:
+        doc["registration_refined"] = reg
     tp = _truth_params(truth)
     if tp:
         cmp = {}
@@ -608,6 +665,7 @@ def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
                 cmp[k]["base_value"] = v["value"]
                 cmp[k]["base_rel_error"] = (v["value"] - cmp[k]["truth"]) / cmp[k]["truth"]
         doc["truth"] = {"parameters": cmp, "effects": tp.get("_effects", {})}
+        doc["truth"]["trajectories_rms_mm"] = _trajectory_errors(exp, out, truth)
     doc["summary"] = _summary(doc)
     doc["provenance"] = {"softscope": __version__, "inputs": man.doc.get("inputs"),
                          "options": man.doc.get("options"),
@@ -618,6 +676,31 @@ def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
                                     for k, v in stages.items()},
                          "wall_time_s": wall_s, "versions": _versions()}
     return doc
+
+
+def _trajectory_errors(exp: Any, out: Path, truth: Any) -> dict[str, float] | None:
+    """RMS 3D distance (mm) of the tracked and the refined trajectories from the truth's
+    pins (truth.json ``pins_mm``), over the pin-frames seen."""
+    from softscope.commands.invert import read_trajectories
+
+    try:
+        T = np.asarray(json.loads(Path(truth).read_text()).get("pins_mm"), float)
+    except (OSError, json.JSONDecodeError, TypeError, ValueError):
+        return None
+    res = {}
+    for name, f in (("tracked", out / "track" / "trajectories.csv"),
+                    ("refined", out / "fit" / "trajectories_refined.csv")):
+        if not f.is_file():
+            continue
+        try:
+            y, _ = read_trajectories(f, exp)
+        except SoftscopeError:
+            continue
+        if y.shape != T.shape:
+            return None
+        e = np.sum((y - T) ** 2, -1)
+        res[name] = float(np.sqrt(np.nanmean(e)))
+    return res or None
 
 
 def _versions() -> dict[str, str]:
@@ -675,6 +758,15 @@ def _summary(doc: Mapping[str, Any]) -> str:
                      + (f", reduced chi2 {rc:.3g}" if rc is not None else ""))
     if dia:
         lines.append("diagnosis: " + str(dia.get("message", dia.get("verdict", ""))))
+    reg = doc.get("registration_refined") or {}
+    if reg:
+        t = reg.get("translation_mm") or [0.0, 0.0, 0.0]
+        line = (f"frame refined against the fit: roll {reg.get('roll_deg', 0.0):+.2f} deg, "
+                f"translation {np.linalg.norm(t):.3f} mm (fit/trajectories_refined.csv)")
+        te = (doc.get("truth") or {}).get("trajectories_rms_mm") or {}
+        if "tracked" in te and "refined" in te:
+            line += (f"; 3D RMS from the truth {te['tracked']:.3f} -> {te['refined']:.3f} mm")
+        lines.append(line)
     names = list(doc.get("parameters", {}))
     if names:
         head = f"  {'parameter':<12} {'base fit':>24}"

@@ -86,6 +86,12 @@ def test_moduli_with_the_membrane_known_from_rendered_video(recording):
     doc = _invert(recording, "inv2", None, "--budget", "30", "--batch", "4", "--levels", "6")
     assert doc["inputs"]["force_source"].endswith("observations.force_csv")
     assert doc["model"]["mesh"] == [100, 6, 2]   # the membrane beam's default
+    # the tracker's roll rule is applied to the simulation too (read from trajectories.npz),
+    # with the registration's 6 nuisance parameters profiled out. Measured: E_b -0.13 %,
+    # E_a -1.7 % (reduced chi2 2.1; frame as tracked: -0.30 %, +0.7 %, reduced chi2 6.0;
+    # the truth's own pins: -0.34 %, +1.5 %). E_a is the fragile one: -2.1 % with 16 lift
+    # levels instead of 6 (docs/fe_inversion.md)
+    assert doc["model"]["frame"]["rule"] == "actuator-roll", doc["model"]["frame"]
     assert doc["evaluations"] <= 30
     par = doc["parameters"]
     for n in ("E_b", "E_a"):

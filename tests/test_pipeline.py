@@ -69,6 +69,27 @@ def test_every_stage_ran_and_wrote_its_outputs(run_dir):
     assert "gravity" in res["diagnosis"]["message"]   # the concealed effect, named
 
 
+def test_the_frame_is_refined_against_the_fit(run_dir):
+    """The tracker's roll rule (actuator pins taken as moving straight up) is applied to the
+    inversion's simulation too, and after the fit the trajectories are moved into the
+    fitted model's frame (fit/trajectories_refined.csv). On this recording (gravity sag,
+    12 mm lift) the edge pins' sideways motion tilts the tracker's frame by 0.44 deg:
+    measured 0.043 mm RMS from the truth as tracked, 0.030 mm refined."""
+    inv = json.loads((run_dir / "invert" / "result.json").read_text())
+    assert inv["model"]["frame"]["rule"] == "actuator-roll", inv["model"]["frame"]
+    assert abs(inv["model"]["frame"]["at_best_fit"]["rule_roll_deg"]) > 0.1
+    res = json.loads((run_dir / "result.json").read_text())
+    reg = res["registration_refined"]
+    assert -0.6 < reg["roll_deg"] < -0.3, reg
+    assert "refined against the fitted simulation" in reg["frame_defined_by"]
+    err = res["truth"]["trajectories_rms_mm"]
+    assert err["refined"] < 0.8 * err["tracked"] and err["refined"] < 0.035, err
+    assert "frame refined against the fit" in res["summary"]
+    with (run_dir / "fit" / "trajectories_refined.csv").open() as fh:
+        head = fh.readline().strip().split(",")
+    assert head[:6] == ["frame", "time_s", "pin", "x_mm", "y_mm", "z_mm"]
+
+
 def test_the_python_api_reopens_a_run(run_dir):
     import softscope
 
@@ -199,6 +220,46 @@ def test_an_output_folder_that_cannot_be_written(run_dir, tmp_path, capsys):
     assert "cannot write" in _err(capsys)
 
 
+def _limited_file_size(limit: int):
+    """preexec_fn of a child whose files cannot grow past ``limit`` bytes: a write past it
+    fails with EFBIG, as a write to a full disk fails with ENOSPC (the same OSError path;
+    a real full file system needs a mount, which a test cannot make)."""
+    import resource
+
+    def pre() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return pre
+
+
+def test_a_full_disk_is_one_clear_message_and_loses_nothing(run_dir, tmp_path):
+    """The report cannot be written (no space for it): `softscope run` says so in one line
+    naming the file, exits 1, keeps every finished stage, and the same command with space
+    again redoes only what was not written."""
+    out = _copy(run_dir, tmp_path)
+    html = out / "report.html"
+    size = html.stat().st_size
+    html.unlink()
+    exp = json.loads((out / "run.json").read_text())["inputs"]["experiment"]
+    cmd = [sys.executable, "-m", "softscope", "run", "--experiment", exp, "--out", str(out),
+           "--workers", "1", "--truth", str(Path(exp).parent / "truth.json"), "--no-rerun",
+           "-q"]
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
+                       preexec_fn=_limited_file_size(size // 4))
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(err) == 1, r.stderr[-2000:]
+    assert "report.html" in err[0] and "Traceback" not in r.stderr, err
+    man = json.loads((out / "run.json").read_text())
+    for s in ("calibrate", "track", "invert", "diagnose", "export"):
+        assert man["stages"][s]["status"] == "done", (s, man["stages"][s])
+    assert man["stages"]["report"]["status"] != "done"
+    json.loads((out / "result.json").read_text())          # intact
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    man = json.loads((out / "run.json").read_text())
+    assert man["stages"]["report"]["status"] == "done" and html.stat().st_size > 0
+
+
 def test_a_malformed_experiment_file_names_the_field(run_dir, tmp_path, capsys):
     import tomllib
 
@@ -293,3 +354,52 @@ def test_bad_videos_are_named_with_the_frame(run_dir, tmp_path, capsys):
                    str(run_dir / "calibrate" / "calib.json"), "--no-diagnose", "-q"])
         msg = _err(capsys)
         assert rc == 2 and name in msg and text in msg, msg
+
+
+def test_invert_reads_how_the_trajectories_frame_was_fixed(run_dir, tmp_path, capsys):
+    from softscope.commands.invert import frame_rule
+
+    traj = run_dir / "track" / "trajectories.csv"
+    rule, why = frame_rule(traj)
+    assert rule == "actuator-roll" and "trajectories.npz" in why
+    alone = tmp_path / "alone" / "trajectories.csv"      # a CSV from elsewhere: as it is
+    alone.parent.mkdir()
+    shutil.copyfile(traj, alone)
+    assert frame_rule(alone)[0] == "as-is"
+    assert frame_rule(alone, "actuator-roll")[0] == "actuator-roll"
+    (alone.parent / "trajectories.npz").write_bytes(b"not an npz")
+    with pytest.raises(Exception, match="unreadable tracking record"):
+        frame_rule(alone)
+    data = _data(run_dir)
+    with pytest.raises(SystemExit) as e:         # argparse: usage error, exit 2
+        main(["invert", "--experiment", str(data / "experiment.toml"), "--observed",
+              str(traj), "--out", str(tmp_path / "inv"), "--frame", "sideways"])
+    assert e.value.code == 2 and "--frame" in capsys.readouterr().err
+
+
+def test_the_registration_nuisance_is_profiled_out_of_the_simulation(run_dir):
+    """TrackedFrameModel: the FE pins through the tracker's roll rule, then moved by the
+    rigid motion that best fits the observation (variable projection). An observation
+    that is the rolled simulation under a known small rigid motion gets that motion back,
+    and the profiled simulation matches it."""
+    from calibration.camera import rodrigues
+    from fem.forward import ForwardModel
+    from softscope.commands.invert import TrackedFrameModel
+    from softscope.experiment import load_experiment
+    from tracking.register import apply_actuator_roll
+
+    exp = load_experiment(_data(run_dir) / "experiment.toml")
+    fm = ForwardModel(exp.to_problem(mesh=_run_fixture.INV_MESH, levels=4))
+    p = {"E_b": 3e5, "E_a": 5e7}
+    S = apply_actuator_roll(fm(p)["pins"], exp.pins_X, 50.0)
+    q = np.array([2e-3, -1e-3, 5e-4, 0.05, -0.03, 0.02])
+    c0 = exp.pins_X.mean(0)
+    y = (S - c0) @ rodrigues(q[:3]).T + c0 + q[3:]
+    m = TrackedFrameModel(fm, exp.pins_X, 50.0, y, np.full_like(y, 0.02))
+    out = m(p)
+    assert np.abs(out["pins"] - y).max() < 1e-7
+    reg = m.registration(p)
+    assert np.allclose(np.radians(reg["rotation_deg"]), q[:3], atol=1e-8)
+    assert np.allclose(reg["translation_mm"], q[3:], atol=1e-6)
+    plain = TrackedFrameModel(fm, exp.pins_X, 50.0)       # no observation: the rule alone
+    assert np.allclose(plain(p)["pins"], S)

@@ -154,17 +154,21 @@ def refine_roll(Z: np.ndarray, S: np.ndarray, X: np.ndarray, actuator_x: float
 
 def refine_registration(Z: np.ndarray, S: np.ndarray, X: np.ndarray, actuator_x: float,
                         lift: np.ndarray, sigma: np.ndarray | None = None,
-                        near_rest: float = 0.1) -> tuple[np.ndarray, dict]:
+                        near_rest: float = 0.1, still_mm: float = 0.05
+                        ) -> tuple[np.ndarray, dict]:
     """Tracked trajectories ``Z`` (F, P, 3; registered by :func:`register_clamped`) moved
     into the frame of a fitted simulation ``S`` (F, P, 3, the model's specimen frame): the
     registration's 6 nuisance parameters refined against the simulated state.
 
     1. roll (about the pin row): :func:`refine_roll`, from the actuator pins' direction of
        motion in ``S`` (what the tracker took as exactly +z);
-    2. pitch, yaw and translation: least squares of ``Z`` against ``S`` over the frames near
-       rest (``lift <= near_rest * max(lift)``), where a simulation is nearly exact
-       whatever its mesh (small strains) yet still carries any sag the model has
-       (gravity), which the tracker's clamp condition had to leave free.
+    2. pitch, yaw and translation: least squares of ``Z`` against ``S`` over the pins that
+       the simulation holds still (displacement from ``X`` at most ``still_mm``) in the
+       frames near rest (``lift <= near_rest * max(lift)``): there the simulated position
+       is the material one whatever the mesh or the moduli, so the refinement cannot
+       import the model's own error (a sag computed on a coarse mesh). Without gravity
+       that is every pin at rest; with it, the pins beside the clamps. Skipped (zeros)
+       when fewer than 3 such pin-frames at 2 distinct x remain.
 
     ``sigma`` (F, P, 3) weights the residuals (NaN / missing: unit weight). Returns the
     refined trajectories and a dict of what was applied (degrees, mm) and the RMS of
@@ -179,7 +183,8 @@ def refine_registration(Z: np.ndarray, S: np.ndarray, X: np.ndarray, actuator_x:
                          f"{S.shape} and {len(lift)} lifts do not match")
     Z1, roll = refine_roll(Z, S, X, actuator_x)
     rest = lift <= near_rest * max(float(lift.max()), 1e-12)
-    ok = np.isfinite(Z1).all(-1) & np.isfinite(S).all(-1) & rest[:, None]
+    still = np.linalg.norm(S - X[None], axis=-1) <= still_mm
+    ok = np.isfinite(Z1).all(-1) & np.isfinite(S).all(-1) & rest[:, None] & still
     w = np.ones_like(Z1) if sigma is None else 1.0 / np.where(
         np.isfinite(sigma) & (np.asarray(sigma) > 0), sigma, 1.0)
     c0 = X.mean(0)
@@ -192,13 +197,14 @@ def refine_registration(Z: np.ndarray, S: np.ndarray, X: np.ndarray, actuator_x:
 
     before = float(np.sqrt(np.mean(np.sum((Z - S)[ok] ** 2, -1)))) if ok.any() else float("nan")
     q = np.zeros(5)
-    if ok.sum() >= 3 and len(np.unique(np.where(ok)[1])) >= 3:
+    if ok.sum() >= 3 and len(np.unique(X[np.where(ok)[1], 0])) >= 2:
         q = least_squares(resid, q, method="lm").x
     Z2 = moved(q, Z1)
     after = float(np.sqrt(np.mean(np.sum((Z2 - S)[ok] ** 2, -1)))) if ok.any() else float("nan")
     info = {"roll_deg": float(np.degrees(roll)), "pitch_deg": float(np.degrees(q[0])),
             "yaw_deg": float(np.degrees(q[1])), "translation_mm": [float(v) for v in q[2:]],
-            "near_rest_frames": int(rest.sum()), "rest_rms_before_mm": before,
+            "near_rest_frames": int(rest.sum()), "still_pin_frames": int(ok.sum()),
+            "rest_rms_before_mm": before,
             "rest_rms_after_mm": after}
     return Z2, info
 

@@ -50,6 +50,99 @@ softscope invert --experiment exp.toml --observed t.csv --out inv --resume     #
 
 JOURNAL = "journal.sqlite"
 RESULT = "result.json"
+FRAMES = ("auto", "actuator-roll", "as-is")
+
+
+class TrackedFrameModel:
+    """The FE model seen through the tracker's registration, with the registration's 6
+    nuisance parameters refined against each simulated state. ``model(params)`` returns
+    the FE pins
+
+    1. passed through :func:`tracking.register.apply_actuator_roll` (the roll about the pin
+       row that puts the pins beside the actuator on a straight +z path, as
+       ``softscope track`` does to the recording): without it the pins' real sideways
+       motion there (the width contracts as the beam stretches: 0.47 deg of roll on the
+       experiment beam) reads as a misfit and biases the fit;
+    2. moved by the small rigid motion (rotation vector about the pins' centroid, rad;
+       translation, mm) that best fits them to the observed ``y`` weighted by ``sigma``
+       (variable projection: the nuisance parameters are solved for in closed loop at
+       every simulation, so the optimiser and the Jacobian see the profiled misfit and no
+       simulation is spent on them). It takes out what the tracker's clamp condition
+       leaves uncertain (measured 0.014 mm of translation, 0.005 deg on the experiment
+       beam); ``registration(params)`` reports it.
+
+    Picklable.
+    """
+
+    def __init__(self, model: Any, pins_X: np.ndarray, actuator_x: float,
+                 y: np.ndarray | None = None, sigma: np.ndarray | None = None):
+        self.model = model
+        self.problem = getattr(model, "problem", None)
+        self.X = np.asarray(pins_X, float)
+        self.actuator_x = float(actuator_x)
+        self.y = None if y is None else np.asarray(y, float)
+        self.w = None if y is None else 1.0 / np.where(
+            np.isfinite(sigma) & (np.asarray(sigma) > 0), sigma, 1.0)
+
+    def _registered(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from scipy.optimize import least_squares
+
+        from calibration.camera import rodrigues
+        from tracking.register import apply_actuator_roll
+
+        S = apply_actuator_roll(S, self.X, self.actuator_x)
+        q = np.zeros(6)
+        if self.y is None or S.shape != self.y.shape:
+            return S, q
+        ok = np.isfinite(self.y).all(-1) & np.isfinite(S).all(-1)
+        if ok.sum() < 3:
+            return S, q
+        c0 = self.X.mean(0)
+
+        def resid(q: np.ndarray) -> np.ndarray:
+            return (((S - c0) @ rodrigues(q[:3]).T + c0 + q[3:] - self.y) * self.w)[ok].ravel()
+
+        q = least_squares(resid, q, method="lm", xtol=1e-14, ftol=1e-14).x
+        return (S - c0) @ rodrigues(q[:3]).T + c0 + q[3:], q
+
+    def __call__(self, params: dict) -> dict:
+        out = dict(self.model(params))
+        out["pins"], _ = self._registered(np.asarray(out["pins"], float))
+        return out
+
+    def registration(self, params: dict) -> dict[str, Any]:
+        """The roll rule's angle and the refined rigid motion at ``params``."""
+        from tracking.register import actuator_roll_angle
+
+        S = np.asarray(self.model(params)["pins"], float)
+        roll = actuator_roll_angle(S, self.X, self.actuator_x)
+        _, q = self._registered(S)
+        return {"rule_roll_deg": float(np.degrees(roll)),
+                "rotation_deg": [float(v) for v in np.degrees(q[:3])],
+                "translation_mm": [float(v) for v in q[3:]]}
+
+
+def frame_rule(observed: str | Path, frame: str = "auto") -> tuple[str, str]:
+    """``(rule, why)``: ``"actuator-roll"`` or ``"as-is"`` for the trajectories at
+    ``observed`` (see ``--frame``); ``auto`` reads the tracker's record
+    (``trajectories.npz`` beside the CSV) and takes ``as-is`` when there is none."""
+    if frame not in FRAMES:
+        raise InputError(f"--frame must be one of {', '.join(FRAMES)}, got {frame!r}")
+    if frame != "auto":
+        return frame, "--frame " + frame
+    npz = Path(observed).with_name("trajectories.npz")
+    if not npz.is_file():
+        return "as-is", f"no {npz.name} beside {Path(observed).name}: taken as the specimen frame"
+    try:
+        with np.load(npz, allow_pickle=False) as d:
+            summary = json.loads(str(d["summary"])) if "summary" in d.files else {}
+            defined = str(d["frame_defined_by"]) if "frame_defined_by" in d.files else ""
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"{npz}: unreadable tracking record ({exc}); give --frame") from None
+    roll = (summary.get("registration") or {}).get("roll_from")
+    if roll == "actuator" or "roll from the actuator" in defined:
+        return "actuator-roll", f"{npz.name}: {defined or 'roll from the actuator'}"
+    return "as-is", f"{npz.name}: {defined or 'frame as recorded'}"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -93,6 +186,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="force 1-sigma where the force CSV has no sigma_N")
     p.add_argument("--timeout", type=float, metavar="S",
                    help="per-simulation time limit, s (a slower one counts as failed)")
+    p.add_argument("--frame", choices=FRAMES, default="auto",
+                   help="how the observed trajectories' frame was fixed: 'actuator-roll' "
+                        "(softscope track: roll about the pin row from the actuator pins' "
+                        "motion, taken as exactly +z; the simulation is passed through "
+                        "the same rule), 'as-is' (a true specimen frame: truth, a "
+                        "reference board); 'auto' (default) reads trajectories.npz beside "
+                        "the CSV")
 
 
 # --------------------------------------------------------------------------- CSV reading
@@ -265,7 +365,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            sigma_mm: float | None = None, force_sigma_n: float | None = None,
            timeout: float | None = None, progress: Any = None,
            blend: str | None = None,
-           check_mesh: tuple[int, int, int] | None = None) -> dict[str, Any]:
+           check_mesh: tuple[int, int, int] | None = None,
+           frame: str = "auto") -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
@@ -321,7 +422,20 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         import dataclasses
 
         problem = dataclasses.replace(problem, blend=blend)
-    model = ForwardModel(problem)
+    rule, rule_why = frame_rule(obs_path, frame)
+    act_x = None
+    if rule == "actuator-roll":
+        from tracking.experiment import ExperimentInfo
+
+        act_x = ExperimentInfo.from_experiment(exp, str(exp_path)).actuator_x
+        if act_x is None:
+            raise InputError(f"{exp_path}: the trajectories' roll was fixed by the actuator "
+                             "but the experiment has no pusher or lifted clamp")
+
+    def observed_as(m: Any) -> Any:
+        return m if act_x is None else TrackedFrameModel(m, exp.pins_X, act_x, y, s)
+
+    model = observed_as(ForwardModel(problem))
     check = None
     if check_mesh is not None:
         cp = exp.to_problem(mesh=check_mesh, levels=levels)
@@ -330,7 +444,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                              "inversion's own mesh: give a finer one")
         import dataclasses
 
-        check = ForwardModel(dataclasses.replace(cp, blend=problem.blend))
+        check = observed_as(ForwardModel(dataclasses.replace(cp, blend=problem.blend)))
     space = exp.space()
     executor: Any
     if scheduler:
@@ -344,6 +458,12 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                    check_label=None if check is None else
                    f"the {'x'.join(map(str, check.problem.mesh))} mesh")
     wall = time.time() - t0
+    frame_doc = {"rule": rule, "why": rule_why, "actuator_x_mm": act_x}
+    if isinstance(model, TrackedFrameModel):
+        try:
+            frame_doc["at_best_fit"] = model.registration(dict(res.best_params))
+        except Exception as exc:  # noqa: BLE001 - a report, not the fit
+            frame_doc["at_best_fit"] = {"error": f"{type(exc).__name__}: {exc}"}
     rep = res.identifiability
     params = {}
     for n in space.names:
@@ -376,6 +496,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                   "material": problem.material, "inclusion": problem.inclusion,
                   "blend": problem.blend,
                   "check_mesh": None if check is None else list(check.problem.mesh),
+                  "frame": frame_doc,
                   "defaults": dict(problem.defaults)},
         "executor": scheduler or (f"{workers} local processes" if workers > 1
                                   else "in-process"),
@@ -428,7 +549,7 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
                      mesh=_mesh(args.mesh), levels=args.levels, sigma_mm=args.sigma_mm,
                      force_sigma_n=args.force_sigma_n, timeout=args.timeout,
                      progress=on_progress, blend=args.blend,
-                     check_mesh=_mesh(args.check_mesh, "--check-mesh"))
+                     check_mesh=_mesh(args.check_mesh, "--check-mesh"), frame=args.frame)
     finally:
         bar.close()
     text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
