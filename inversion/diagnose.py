@@ -341,7 +341,8 @@ def _lsq_step(J: np.ndarray, r: np.ndarray, rcond: float = 1e-3) -> np.ndarray:
 
 def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: np.ndarray,
                   J: np.ndarray, scale: np.ndarray, max_iter: int, start_step=None,
-                  say: Callable[[str], None] = lambda m: None, cheap: Sequence[str] = ()):
+                  say: Callable[[str], None] = lambda m: None, cheap: Sequence[str] = (),
+                  exact_end: bool = True):
     """Bounded Gauss-Newton on the scaled residuals from a known Jacobian ``J`` (columns in
     ``co.names`` order).
 
@@ -349,7 +350,8 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
     ``cheap`` parameters (no new simulation: they act on a simulation already made) are
     recomputed by finite differences at every accepted point; the others are updated by
     Broyden's rank-one formula, and recomputed once at the end (so the returned Jacobian
-    is exact). Returns (params, r, J, chi2, iterations)."""
+    is exact; ``exact_end=False``: the Broyden columns are returned as they are, for a
+    caller that may not need them). Returns (params, r, J, chi2, iterations)."""
     x = co.to_x(current)
     params = dict(current)
     chi2 = float(r @ r)
@@ -437,7 +439,7 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
             radius = min(1.0, radius * 2)
         if gain < 1e-3 * chi2 + 0.05:
             break
-    if ei and moved:  # (not moved: the Jacobian given is still the one at this point)
+    if ei and moved and exact_end:  # (not moved: the Jacobian given is the one here)
         pts, h = fd_points(x, params, ei)
         res = ev.batch(pts)
         for m_, k in enumerate(ei):
@@ -752,6 +754,7 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         current_names = current_names + [q.name for q in c.parameters]
         remaining = [x for x in remaining if x.name != c.name]
         r_cur, J_cur = res["r"], res["J"]
+        stale_jacobian = False
         if refresh is not None and refresh(current):
             # the model itself depends on the fit (a discretisation correction made at the
             # base fit, say): remake it at the new parameters and polish again
@@ -772,12 +775,28 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                     if rk is not None:
                         J_cur[:, k] = (rk * scale - r1) / h[k]
                 current, r_cur, J_cur, c1, _ = _gauss_newton(ev, co, current, r1, J_cur,
-                                                             scale, 2, say=say, cheap=cheap)
+                                                             scale, 2, say=say, cheap=cheap,
+                                                             exact_end=False)
+                stale_jacobian = True
                 found[-1]["values"] = {q.name: current[q.name] for q in c.parameters}
                 found[-1]["refreshed"] = True
         alarm, chi2_cur, dof_cur, tests_cur = detect(r_cur, len(current_names))
         if not alarm:
             break
+        if stale_jacobian:
+            # another round: the FE columns exact again (the polish left Broyden's)
+            co = _Coords(space, current_names, cands)
+            x = co.to_x(current)
+            h = co.fd_steps(x)
+            ei = [k for k, n in enumerate(current_names) if n not in cheap]
+            pts = []
+            for k in ei:
+                xk = x.copy()
+                xk[k] += h[k]
+                pts.append(co.to_params(xk, current))
+            for k, rk in zip(ei, ev.batch(pts)):
+                if rk is not None:
+                    J_cur[:, k] = (rk * scale - r_cur) / h[k]
     R_after = split_pins(r_cur)
     without = None
     if not found:
