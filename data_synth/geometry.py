@@ -29,6 +29,8 @@ class TriMesh:
         front of it (for decals lying on a surface).
     cull : skip back faces (only for closed, outward-oriented meshes).
     specular : weight of the Blinn-Phong highlight (0 = matte).
+    material : (N, 3) reference (material) coordinates of the vertices, or None; where given,
+        painted pins (:class:`Discs` with ``painted=True``) are drawn on this surface.
     """
 
     vertices: np.ndarray
@@ -38,6 +40,7 @@ class TriMesh:
     depth_bias_mm: float = 0.0
     cull: bool = True
     specular: float = 0.0
+    material: np.ndarray | None = None
 
 
 def _grid_box(lo: np.ndarray, hi: np.ndarray, n: tuple[int, int, int]
@@ -144,13 +147,14 @@ def surface_mesh(vertices: np.ndarray, triangles: np.ndarray, X_ref: np.ndarray,
     Parameters
     ----------
     vertices : (N, 3) deformed positions, mm; triangles : (M, 3) outward-oriented;
-    X_ref : (N, 3) reference positions (for the smoothing groups); albedo : scalar or (N,).
+    X_ref : (N, 3) reference positions (for the smoothing groups, and the material
+    coordinates painted pins are drawn in); albedo : scalar or (N,).
     """
     V = np.asarray(vertices, float)
     T = np.asarray(triangles, np.int64)
     alb = np.broadcast_to(np.asarray(albedo, float), (len(V),)).copy()
     return TriMesh(V, T, corner_normals(V, T, face_groups(T, X_ref)), alb,
-                   cull=True, specular=specular)
+                   cull=True, specular=specular, material=np.asarray(X_ref, float))
 
 
 def box_mesh(lo: np.ndarray, hi: np.ndarray, albedo: float, cell_mm: float = 10.0,
@@ -202,15 +206,26 @@ def disc_meshes(centers: np.ndarray, normals: np.ndarray, radius: float, albedo:
 
 @dataclass(frozen=True)
 class Discs:
-    """Flat round decals (pins), rendered analytically: each sample's ray is intersected
-    with the disc's plane and its coverage is a one-sample-wide linear ramp across the rim,
-    so edges are anti-aliased symmetrically and the blob's centroid is the projected centre.
+    """Round pins, rendered analytically.
+
+    Decals (default): flat discs tangent at the pin: each sample's ray is intersected with
+    the disc's plane and its coverage is a one-sample-wide linear ramp across the rim, so
+    edges are anti-aliased symmetrically and the blob's centroid is the projected centre.
+    Where the surface bends sharply a flat disc leaves it (concave: the surface clips its
+    rim; the depth bias decides how much).
+
+    Painted (``painted=True``, ``material`` given): dots of paint on the surface, the set
+    of surface points within ``radius_mm`` of the pin's material point in the reference
+    configuration, drawn by the surface rasteriser on every :class:`TriMesh` that carries
+    material coordinates: they bend, stretch and are shaded with the surface.
 
     Parameters
     ----------
     centers : (P, 3) mm, world frame; normals : (P, 3) unit, facing outward;
     radius_mm : disc radius; albedo : reflectance;
     depth_bias_mm : the discs win the depth test against surfaces this close behind them.
+    painted : draw as paint on the surface (see above); material : (P, 3) reference
+        coordinates of the pins (required when painted).
     """
 
     centers: np.ndarray
@@ -218,14 +233,19 @@ class Discs:
     radius_mm: float
     albedo: float
     depth_bias_mm: float = 0.1
+    painted: bool = False
+    material: np.ndarray | None = None
 
 
 def merge(meshes: list[TriMesh]) -> dict[str, np.ndarray]:
     """Concatenate meshes into flat arrays for the rasteriser (per-triangle bias, cull,
     specular)."""
-    Vs, Ts, Ns, As, B, C, S = [], [], [], [], [], [], []
+    Vs, Ts, Ns, As, B, C, S, Ms, Pt = [], [], [], [], [], [], [], [], []
     off = 0
     for m in meshes:
+        Ms.append(np.zeros((len(m.vertices), 3)) if m.material is None
+                  else np.asarray(m.material, float).reshape(-1, 3))
+        Pt.append(np.full(len(m.triangles), m.material is not None))
         Vs.append(np.asarray(m.vertices, float))
         Ts.append(np.asarray(m.triangles, np.int64) + off)
         Ns.append(np.asarray(m.normals, float))
@@ -238,7 +258,8 @@ def merge(meshes: list[TriMesh]) -> dict[str, np.ndarray]:
     if not Vs:
         z = np.zeros((0, 3))
         return dict(V=z, T=np.zeros((0, 3), np.int64), N=np.zeros((0, 3, 3)),
-                    A=np.zeros(0), bias=np.zeros(0), cull=np.zeros(0, bool), spec=np.zeros(0))
+                    A=np.zeros(0), bias=np.zeros(0), cull=np.zeros(0, bool), spec=np.zeros(0),
+                    Mref=z, paint=np.zeros(0, bool))
     return dict(V=np.concatenate(Vs), T=np.concatenate(Ts), N=np.concatenate(Ns),
                 A=np.concatenate(As), bias=np.concatenate(B), cull=np.concatenate(C),
-                spec=np.concatenate(S))
+                spec=np.concatenate(S), Mref=np.concatenate(Ms), paint=np.concatenate(Pt))

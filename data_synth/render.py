@@ -74,8 +74,23 @@ def _undistort_grid(K, dist, W, H, s, out_x, out_y):  # pragma: no cover - numba
 
 
 @njit(cache=True)
+def _paint_rho(w0, w1, iza, izb, izc, Ma, Mb, Mc, Pm, k):  # pragma: no cover - numba
+    """Material-space distance to pin ``k`` of the point with screen barycentrics w0, w1."""
+    w2 = 1.0 - w0 - w1
+    iz = w0 * iza + w1 * izb + w2 * izc
+    q0 = w0 * iza / iz
+    q1 = w1 * izb / iz
+    q2 = 1.0 - q0 - q1
+    dx = q0 * Ma[0] + q1 * Mb[0] + q2 * Mc[0] - Pm[k, 0]
+    dy = q0 * Ma[1] + q1 * Mb[1] + q2 * Mc[1] - Pm[k, 1]
+    dz = q0 * Ma[2] + q1 * Mb[2] + q2 * Mc[2] - Pm[k, 2]
+    return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@njit(cache=True)
 def _raster(xs, ys, i0, j0, img, zbuf, Vc, uvs, T, Nc, A, bias, cull, spec, light,
-            ambient, diffuse, shininess, near, margin_abs, margin_quad):  # pragma: no cover
+            ambient, diffuse, shininess, near, margin_abs, margin_quad,
+            Mref, paint, Pm, prad, palb):  # pragma: no cover
     Hr, Wr = img.shape
     M = T.shape[0]
     hx = 0.0
@@ -114,6 +129,22 @@ def _raster(xs, ys, i0, j0, img, zbuf, Vc, uvs, T, Nc, A, bias, cull, spec, ligh
         iza, izb, izc = 1.0 / za, 1.0 / zb, 1.0 / zc
         bm = bias[m]
         sm = spec[m]
+        # painted pins that can touch this triangle (material-space bounding test)
+        npk = 0
+        kk = np.empty(4, np.int64)
+        Ma, Mb, Mc = Mref[ia], Mref[ib], Mref[ic]
+        if paint[m] and Pm.shape[0] > 0:
+            for k in range(Pm.shape[0]):
+                ok = True
+                for a in range(3):
+                    lo_ = min(Ma[a], min(Mb[a], Mc[a])) - prad - 0.5
+                    hi_ = max(Ma[a], max(Mb[a], Mc[a])) + prad + 0.5
+                    if Pm[k, a] < lo_ or Pm[k, a] > hi_:
+                        ok = False
+                        break
+                if ok and npk < 4:
+                    kk[npk] = k
+                    npk += 1
         ua, va = uvs[ia, 0], uvs[ia, 1]
         ub, vb = uvs[ib, 0], uvs[ib, 1]
         uc, vc = uvs[ic, 0], uvs[ic, 1]
@@ -178,6 +209,34 @@ def _raster(xs, ys, i0, j0, img, zbuf, Vc, uvs, T, Nc, A, bias, cull, spec, ligh
                     ny /= nn
                     nz /= nn
                 alb = q0 * A[ia] + q1 * A[ib] + q2 * A[ic]
+                for n_ in range(npk):
+                    k = kk[n_]
+                    rho = _paint_rho(w0, w1, iza, izb, izc, Ma, Mb, Mc, Pm, k)
+                    if rho > prad + 0.5:
+                        continue
+                    # coverage: a one-sample-wide ramp across the rim, the sample's
+                    # footprint measured in material space from its two neighbours
+                    gj = J + j0 + 1 if J + j0 + 1 < xs.shape[1] else J + j0 - 1
+                    gi = I + i0 + 1 if I + i0 + 1 < xs.shape[0] else I + i0 - 1
+                    qx = np.float64(xs[I + i0, gj])
+                    qy = np.float64(ys[I + i0, gj])
+                    v0 = ((xb - qx) * (yc - qy) - (xc - qx) * (yb - qy)) * inv_area
+                    v1 = ((xc - qx) * (ya - qy) - (xa - qx) * (yc - qy)) * inv_area
+                    rj = _paint_rho(v0, v1, iza, izb, izc, Ma, Mb, Mc, Pm, k)
+                    qx = np.float64(xs[gi, J + j0])
+                    qy = np.float64(ys[gi, J + j0])
+                    v0 = ((xb - qx) * (yc - qy) - (xc - qx) * (yb - qy)) * inv_area
+                    v1 = ((xc - qx) * (ya - qy) - (xa - qx) * (yc - qy)) * inv_area
+                    ri = _paint_rho(v0, v1, iza, izb, izc, Ma, Mb, Mc, Pm, k)
+                    wf = abs(rj - rho) + abs(ri - rho)
+                    if wf <= 0.0:
+                        continue
+                    cv = 0.5 + (prad - rho) / wf
+                    if cv <= 0.0:
+                        continue
+                    if cv > 1.0:
+                        cv = 1.0
+                    alb = cv * palb + (1.0 - cv) * alb
                 ndl = nx * light[0] + ny * light[1] + nz * light[2]
                 if ndl < 0.0:
                     ndl = 0.0
@@ -545,6 +604,11 @@ class Renderer:
         W, H = cam.size
         m, discs, rims = pre if pre is not None else self._split(items)
         vis_all: list[np.ndarray] = []
+        painted = [d for d in discs if d.painted]
+        if len({(float(d.radius_mm), float(d.albedo)) for d in painted}) > 1:
+            raise InputError("renderer: painted pins of one frame share one radius and albedo")
+        Pm = (np.concatenate([np.asarray(d.material, float).reshape(-1, 3) for d in painted])
+              if painted else np.zeros((0, 3)))
         if len(m["T"]):
             Vc, uvs = self._project(c, m["V"])
             Nc = np.einsum("ij,mkj->mki", cam.R, m["N"])
@@ -552,7 +616,10 @@ class Renderer:
                     np.ascontiguousarray(np.nan_to_num(uvs, nan=0.0)), m["T"],
                     np.ascontiguousarray(Nc), m["A"], m["bias"], m["cull"], m["spec"],
                     np.ascontiguousarray(c.light_cam), float(st.ambient), float(st.diffuse),
-                    float(st.shininess), _NEAR, 1.0, c.bow)
+                    float(st.shininess), _NEAR, 1.0, c.bow,
+                    np.ascontiguousarray(m["Mref"]), m["paint"], np.ascontiguousarray(Pm),
+                    float(painted[0].radius_mm) if painted else 0.0,
+                    float(painted[0].albedo) if painted else 0.0)
         for d, rim in zip(discs, rims):
             P = len(d.centers)
             if P == 0:
@@ -575,9 +642,10 @@ class Renderer:
             Nn = Nw @ cam.R.T
             vals = float(d.albedo) * (st.ambient + st.diffuse * np.clip(
                 Nn @ c.light_cam, 0.0, None))
-            _raster_discs(c.xs, c.ys, I0, J0, img, zbuf, np.ascontiguousarray(Cc),
-                          np.ascontiguousarray(Nn), float(d.radius_mm),
-                          np.ascontiguousarray(vals), float(d.depth_bias_mm), boxes)
+            if not d.painted:      # painted pins were drawn with the surface
+                _raster_discs(c.xs, c.ys, I0, J0, img, zbuf, np.ascontiguousarray(Cc),
+                              np.ascontiguousarray(Nn), float(d.radius_mm),
+                              np.ascontiguousarray(vals), float(d.depth_bias_mm), boxes)
             # visible: facing the camera, inside the image, nothing in front of the centre
             _, uvc = self._project(c, np.asarray(d.centers, float).reshape(-1, 3))
             vis = np.zeros(P, bool)

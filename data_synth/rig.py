@@ -85,9 +85,11 @@ def frame_meshes(scene: Scene, points: np.ndarray, triangles: np.ndarray, X_ref:
                                                       g.thickness_mm]) / 2)
     meshes: list[TriMesh | Discs] = [surface_mesh(points, T, X_ref, scene.rig.specimen_albedo)]
     if len(pins):
+        painted = scene.pins.style == "painted"
         meshes.append(Discs(np.asarray(pins, float), np.asarray(pin_normals, float),
                             scene.pins.radius_mm, scene.pins.albedo,
-                            depth_bias_mm=pin_depth_bias_mm))
+                            depth_bias_mm=pin_depth_bias_mm, painted=painted,
+                            material=scene.pins.array() if painted else None))
     if rig != "none":
         meshes += rig_meshes(scene, lift_mm, rig)
     return meshes

@@ -177,14 +177,18 @@ class Membrane:
 
 @dataclass(frozen=True)
 class Pins:
-    """Pins: material points on the specimen's surface, rendered as flat discs.
+    """Pins: material points on the specimen's surface, rendered as round dots.
 
-    ``material_mm`` is (P, 3), the pins' reference (material) coordinates.
+    ``material_mm`` is (P, 3), the pins' reference (material) coordinates. ``style``:
+    ``"decal"`` (default) a flat disc tangent at the pin; ``"painted"`` a dot of paint on
+    the surface (the surface points within ``radius_mm`` of the pin in the reference
+    configuration), which bends and stretches with it.
     """
 
     material_mm: tuple[tuple[float, float, float], ...] = ()
     radius_mm: float = 0.9
     albedo: float = 0.06
+    style: str = "decal"
 
     def array(self) -> np.ndarray:
         """Material coordinates as an array (P, 3), mm."""
@@ -390,6 +394,9 @@ class Scene:
                              f"[0,{g.thickness_mm}] mm")
         if not self.pins.radius_mm > 0:
             raise InputError(f"scene {self.name}: pins.radius_mm must be > 0")
+        if self.pins.style not in ("decal", "painted"):
+            raise InputError(f"scene {self.name}: pins.style must be 'decal' or 'painted', "
+                             f"got {self.pins.style!r}")
         for c in self.rig.clamps:
             if c.moves not in ("fixed", "lift"):
                 raise InputError(f"scene {self.name}: rig clamp moves must be 'fixed' or "

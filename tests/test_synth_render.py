@@ -214,3 +214,32 @@ def test_the_pusher_rises_with_the_lift_and_the_clamps_stay(beam):
     assert abs(at_peak[vj, uj] - sr.renderer.render_float(0, [])[vj, uj]) < 1e-6
     table_only = alone.render_float(0, [])
     assert abs(at_rest[vj, uj] - table_only[vj, uj]) > 0.02     # it is the jaw, not the table
+
+
+@pytest.mark.parametrize("frame", [0, 45])
+def test_painted_pins_are_dots_on_the_surface(frame):
+    """``pins.style = "painted"``: the pins are paint on the surface (drawn by the surface
+    rasteriser from the material coordinates), not decals. On the flat beam at rest their
+    blob centres are the projected truth like the decals'; bent (kinematic truth) the dot
+    stretches and bends with the surface, so its blob centre is no longer exactly the
+    projected material centre: measured 0.109 px at most (decals: < 0.05)."""
+    scene = scene_from_name("experiment-beam", {"pins.style": "painted"})
+    assert scene.pins.style == "painted"
+    truth = kinematic_truth(scene)
+    sr = StereoRenderer(scene, truth, seed=0, settings=RenderSettings(noise=False))
+    cam = sr.cameras[0]
+    pts, pins, nrm, lift = sr.state(frame, 0)
+    meshes = frame_meshes(scene, pts, sr.triangles, truth.X_ref, pins, nrm, lift,
+                          oriented=True, rig="moving")
+    assert any(isinstance(m, Discs) and m.painted for m in meshes)
+    with_pins = sr.renderer.render_float(0, meshes)
+    without = sr.renderer.render_float(0, frame_meshes(
+        scene, pts, sr.triangles, truth.X_ref, pins[:0], nrm[:0], lift, oriented=True,
+        rig="moving"))
+    diff = without - with_pins
+    uv = cam.project(pins)
+    c = _centroids(diff, uv)
+    err = np.linalg.norm(c - uv, axis=1)
+    assert err.max() < (0.05 if frame == 0 else 0.15), err.max()
+    with pytest.raises(Exception, match="pins.style"):
+        scene_from_name("experiment-beam", {"pins.style": "sticker"})
