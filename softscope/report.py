@@ -468,6 +468,15 @@ def _tracking(doc, files) -> None:
                  ", ".join(fmt(v) for v in s.get("median_sigma_mm") or [])],
                 ["registration residual (mm)", s.get("registration_residual_mm")],
                 ["specimen frame defined by", s.get("frame_defined_by")]]
+        reg = files.json("fit/registration_refined.json") \
+            if files.path("fit/registration_refined.json").exists() else None
+        if reg:
+            t = reg.get("translation_mm") or [0.0, 0.0, 0.0]
+            rows += [["frame refined against the fit: roll (deg)", reg.get("roll_deg")],
+                     ["... pitch, yaw (deg)", f"{fmt(reg.get('pitch_deg'))}, "
+                                              f"{fmt(reg.get('yaw_deg'))}"],
+                     ["... translation x, y, z (mm)", ", ".join(fmt(v) for v in t)],
+                     ["refined trajectories", "fit/trajectories_refined.csv"]]
         doc.table(["figure", "value"], rows, num={1})
         for m in s.get("messages") or []:
             doc.p(f"warning: {m}", "bad")
