@@ -222,6 +222,8 @@ def experiment_document(scene: Scene, files: dict[str, Any],
         "material": {"model": m.model, "incompressible": True,
                      "density_kg_m3": m.density_kg_m3},
         "pins": {"radius_mm": scene.pins.radius_mm,
+                 **({"height_mm": float(scene.pins.height_mm)}
+                    if scene.pins.style == "sphere" and scene.pins.height_mm else {}),
                  "material_mm": [list(map(float, p)) for p in scene.pins.array()]},
         "boundary_conditions": [],
         "load": {

@@ -226,6 +226,8 @@ class Discs:
     depth_bias_mm : the discs win the depth test against surfaces this close behind them.
     painted : draw as paint on the surface (see above); material : (P, 3) reference
         coordinates of the pins (required when painted).
+    sphere : draw each pin as a shaded sphere of ``radius_mm`` centred at ``centers``
+        (a pin's head; the caller places the centre above the surface).
     """
 
     centers: np.ndarray
@@ -235,6 +237,7 @@ class Discs:
     depth_bias_mm: float = 0.1
     painted: bool = False
     material: np.ndarray | None = None
+    sphere: bool = False
 
 
 def merge(meshes: list[TriMesh]) -> dict[str, np.ndarray]:

@@ -308,6 +308,71 @@ def _raster_discs(xs, ys, i0, j0, img, zbuf, C, Nn, radius, vals, bias,
                 img[I, J] = cov * vals[p] + (1.0 - cov) * img[I, J]
 
 
+@njit(cache=True)
+def _raster_spheres(xs, ys, i0, j0, img, zbuf, C, radius, albedo, light, ambient,
+                    diffuse, boxes):  # pragma: no cover - numba
+    """Shaded spheres (pin heads) centred at C (P, 3), camera frame: each sample's ray is
+    intersected with the sphere (Lambert shading from the hit point's normal, z-buffer
+    against the surfaces drawn before), its coverage a one-sample-wide ramp across the
+    silhouette."""
+    Hr, Wr = img.shape
+    Hs, Ws = xs.shape
+    r2 = radius * radius
+    for p in range(C.shape[0]):
+        cx, cy, cz = C[p, 0], C[p, 1], C[p, 2]
+        cc = cx * cx + cy * cy + cz * cz
+        I0 = max(boxes[p, 0] - i0, 0)
+        I1 = min(boxes[p, 1] - i0, Hr - 1)
+        J0 = max(boxes[p, 2] - j0, 0)
+        J1 = min(boxes[p, 3] - j0, Wr - 1)
+        for I in range(I0, I1 + 1):
+            gi = I + i0
+            gi2 = gi + 1 if gi + 1 < Hs else gi - 1
+            for J in range(J0, J1 + 1):
+                gj = J + j0
+                gj2 = gj + 1 if gj + 1 < Ws else gj - 1
+                px = np.float64(xs[gi, gj])
+                py = np.float64(ys[gi, gj])
+                dd = px * px + py * py + 1.0
+                b = px * cx + py * cy + cz
+                rho = np.sqrt(max(cc - b * b / dd, 0.0))
+                qx = np.float64(xs[gi, gj2])
+                qy = np.float64(ys[gi, gj2])
+                d2 = qx * qx + qy * qy + 1.0
+                b2 = qx * cx + qy * cy + cz
+                rj = np.sqrt(max(cc - b2 * b2 / d2, 0.0))
+                qx = np.float64(xs[gi2, gj])
+                qy = np.float64(ys[gi2, gj])
+                d2 = qx * qx + qy * qy + 1.0
+                b2 = qx * cx + qy * cy + cz
+                ri = np.sqrt(max(cc - b2 * b2 / d2, 0.0))
+                w = abs(rj - rho) + abs(ri - rho)
+                if w <= 0.0:
+                    continue
+                cov = 0.5 + (radius - rho) / w
+                if cov <= 0.0:
+                    continue
+                if cov > 1.0:
+                    cov = 1.0
+                disc = b * b - dd * (cc - r2)
+                t = (b - np.sqrt(disc)) / dd if disc > 0.0 else b / dd
+                if t <= 0.0 or t >= zbuf[I, J]:
+                    continue
+                nx = t * px - cx
+                ny = t * py - cy
+                nz = t - cz
+                nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+                if nn > 0.0:
+                    nx /= nn
+                    ny /= nn
+                    nz /= nn
+                ndl = nx * light[0] + ny * light[1] + nz * light[2]
+                if ndl < 0.0:
+                    ndl = 0.0
+                val = albedo * (ambient + diffuse * ndl)
+                img[I, J] = cov * val + (1.0 - cov) * img[I, J]
+
+
 _NEAR = 1.0  # mm: triangles with a vertex closer to the camera are skipped
 
 # --------------------------------------------------------------------------- settings
@@ -642,7 +707,22 @@ class Renderer:
             Nn = Nw @ cam.R.T
             vals = float(d.albedo) * (st.ambient + st.diffuse * np.clip(
                 Nn @ c.light_cam, 0.0, None))
-            if not d.painted:      # painted pins were drawn with the surface
+            if d.sphere:
+                r_px = (float(np.max(cam.K[[0, 1], [0, 1]])) * s * 1.3 * float(d.radius_mm)
+                        / np.maximum(Cc[:, 2], 1e-6) + 3.0)
+                _, uv0 = self._project(c, np.asarray(d.centers, float).reshape(-1, 3))
+                ok0 = np.all(np.isfinite(uv0), axis=1)
+                uv0 = np.nan_to_num(uv0)
+                boxes[:, 0] = np.floor(uv0[:, 1] - r_px).clip(-1, H * s + 1)
+                boxes[:, 1] = np.ceil(uv0[:, 1] + r_px).clip(-1, H * s + 1)
+                boxes[:, 2] = np.floor(uv0[:, 0] - r_px).clip(-1, W * s + 1)
+                boxes[:, 3] = np.ceil(uv0[:, 0] + r_px).clip(-1, W * s + 1)
+                boxes[~ok0] = [0, -1, 0, -1]
+                _raster_spheres(c.xs, c.ys, I0, J0, img, zbuf, np.ascontiguousarray(Cc),
+                                float(d.radius_mm), float(d.albedo),
+                                np.ascontiguousarray(c.light_cam), float(st.ambient),
+                                float(st.diffuse), boxes)
+            elif not d.painted:    # painted pins were drawn with the surface
                 _raster_discs(c.xs, c.ys, I0, J0, img, zbuf, np.ascontiguousarray(Cc),
                               np.ascontiguousarray(Nn), float(d.radius_mm),
                               np.ascontiguousarray(vals), float(d.depth_bias_mm), boxes)

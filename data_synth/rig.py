@@ -86,10 +86,15 @@ def frame_meshes(scene: Scene, points: np.ndarray, triangles: np.ndarray, X_ref:
     meshes: list[TriMesh | Discs] = [surface_mesh(points, T, X_ref, scene.rig.specimen_albedo)]
     if len(pins):
         painted = scene.pins.style == "painted"
-        meshes.append(Discs(np.asarray(pins, float), np.asarray(pin_normals, float),
-                            scene.pins.radius_mm, scene.pins.albedo,
+        sphere = scene.pins.style == "sphere"
+        C = np.asarray(pins, float)
+        Nrm = np.asarray(pin_normals, float)
+        if sphere and scene.pins.height_mm:
+            C = C + scene.pins.height_mm * Nrm / np.linalg.norm(Nrm, axis=-1, keepdims=True)
+        meshes.append(Discs(C, Nrm, scene.pins.radius_mm, scene.pins.albedo,
                             depth_bias_mm=pin_depth_bias_mm, painted=painted,
-                            material=scene.pins.array() if painted else None))
+                            material=scene.pins.array() if painted else None,
+                            sphere=sphere))
     if rig != "none":
         meshes += rig_meshes(scene, lift_mm, rig)
     return meshes

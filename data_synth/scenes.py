@@ -182,13 +182,16 @@ class Pins:
     ``material_mm`` is (P, 3), the pins' reference (material) coordinates. ``style``:
     ``"decal"`` (default) a flat disc tangent at the pin; ``"painted"`` a dot of paint on
     the surface (the surface points within ``radius_mm`` of the pin in the reference
-    configuration), which bends and stretches with it.
+    configuration), which bends and stretches with it; ``"sphere"`` a shaded ball of
+    ``radius_mm`` (a pin's head) centred ``height_mm`` above the material point along the
+    surface normal (0: centred on it, half sunk into the surface).
     """
 
     material_mm: tuple[tuple[float, float, float], ...] = ()
     radius_mm: float = 0.9
     albedo: float = 0.06
     style: str = "decal"
+    height_mm: float = 0.0
 
     def array(self) -> np.ndarray:
         """Material coordinates as an array (P, 3), mm."""
@@ -394,9 +397,11 @@ class Scene:
                              f"[0,{g.thickness_mm}] mm")
         if not self.pins.radius_mm > 0:
             raise InputError(f"scene {self.name}: pins.radius_mm must be > 0")
-        if self.pins.style not in ("decal", "painted"):
-            raise InputError(f"scene {self.name}: pins.style must be 'decal' or 'painted', "
-                             f"got {self.pins.style!r}")
+        if self.pins.style not in ("decal", "painted", "sphere"):
+            raise InputError(f"scene {self.name}: pins.style must be 'decal', 'painted' or "
+                             f"'sphere', got {self.pins.style!r}")
+        if not np.isfinite(self.pins.height_mm) or self.pins.height_mm < 0:
+            raise InputError(f"scene {self.name}: pins.height_mm must be >= 0")
         for c in self.rig.clamps:
             if c.moves not in ("fixed", "lift"):
                 raise InputError(f"scene {self.name}: rig clamp moves must be 'fixed' or "

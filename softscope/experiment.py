@@ -100,6 +100,9 @@ class Pins(_Strict):
     ``spacing_mm`` and the row's ``y_mm`` and ``z_mm`` (written out as ``material_mm``)."""
 
     radius_mm: PositiveFloat | None = None
+    #: height of the tracked point above the surface along its outward normal, mm: the
+    #: centre of a pin's head (0 for dots, decals and paint)
+    height_mm: NonNegFloat = 0.0
     material_mm: Annotated[list[tuple[FiniteFloat, FiniteFloat, FiniteFloat]],
                            Field(min_length=1)]
     names: list[str] | None = None
@@ -485,6 +488,25 @@ class Experiment(_Strict):
     def pins_X(self) -> np.ndarray:
         """(P, 3) mm: the pins' material coordinates."""
         return np.asarray(self.pins.material_mm, float).reshape(-1, 3)
+
+    @property
+    def pin_normals_rest(self) -> np.ndarray:
+        """(P, 3): the outward unit normal of the specimen face each pin lies on."""
+        X = self.pins_X
+        L = np.array([self.specimen.length_mm, self.specimen.width_mm,
+                      self.specimen.thickness_mm])
+        d = np.minimum(np.abs(X), np.abs(L - X))
+        a = np.argmin(d, axis=1)
+        n = np.zeros_like(X)
+        far = np.abs(L[a] - X[np.arange(len(X)), a]) < np.abs(X[np.arange(len(X)), a])
+        n[np.arange(len(X)), a] = np.where(far, 1.0, -1.0)
+        return n
+
+    @property
+    def tracked_points_rest(self) -> np.ndarray:
+        """(P, 3) mm: what the cameras track at rest: the pins' material points raised by
+        ``[pins] height_mm`` along their face's outward normal (the heads' centres)."""
+        return self.pins_X + float(self.pins.height_mm or 0.0) * self.pin_normals_rest
 
     @property
     def unknown_names(self) -> tuple[str, ...]:

@@ -539,7 +539,13 @@ def _export(exp: Any, exp_path: Path, traj: Path, inv_json: Path, diag_json: Pat
                         vertices_final=X[None] + pf["u"][idx][:, used])
     peak = int(np.argmax(np.asarray(exp.load.lift_mm, float)))
     write_mesh(fdir / "mesh_final.vtu", m, displacement=pf["u"][peak])
-    _refine_frame(exp, traj, pf["pins"], fdir)
+    S = pf["pins"]
+    if float(exp.pins.height_mm or 0.0) > 0:      # the tracked points are the pins' heads
+        from softscope.commands.invert import observation_model
+
+        om = observation_model(exp, problem)
+        S = om.pins(om.model(final))
+    _refine_frame(exp, traj, S, fdir)
 
 
 def _refine_frame(exp: Any, traj: Path, S: np.ndarray, fdir: Path) -> None:
@@ -563,7 +569,7 @@ def _refine_frame(exp: Any, traj: Path, S: np.ndarray, fdir: Path) -> None:
         return
     y, s = read_trajectories(traj, exp)
     lift = np.asarray(exp.load.lift_mm, float)
-    Z, info = refine_registration(y, S, exp.pins_X, act_x, lift, s)
+    Z, info = refine_registration(y, S, exp.tracked_points_rest, act_x, lift, s)
     info["frame_defined_by"] = ("the tracker's registration (" + why + "), refined against "
                                 "the fitted simulation: roll from its actuator pins' "
                                 "direction of motion, pitch, yaw and translation from the "

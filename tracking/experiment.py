@@ -111,7 +111,9 @@ class ExperimentInfo:
             dt = np.diff(t)
             if len(dt) and np.all(dt > 0) and np.ptp(dt) <= 1e-6 * float(np.mean(dt)):
                 fps = 1.0 / float(np.mean(dt))   # the load history's times are the frames'
-        return cls(pins_X=exp.pins_X, pin_names=exp.pins.pin_names, clamp_x=tuple(clamp_x),
+        # the points the cameras see: the heads' centres when the pins have a height
+        return cls(pins_X=exp.tracked_points_rest, pin_names=exp.pins.pin_names,
+                   clamp_x=tuple(clamp_x),
                    actuator_x=act_x, width_mm=float(exp.specimen.width_mm),
                    fps=None if fps is None else float(fps), source=source)
 

@@ -47,6 +47,7 @@ spacing_mm = 4.2105
 y_mm = 2.5
 z_mm = 3.0                 # on the top face
 radius_mm = 0.9
+height_mm = 0.0            # what the cameras track above the surface: a pin head's centre
 # names = ["p0", "p1", ...] # optional, one per pin
 
 # Boundary conditions: clamps ("fixed", or "lift" for a lifted end) and pushers.

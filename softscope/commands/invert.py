@@ -53,36 +53,90 @@ RESULT = "result.json"
 FRAMES = ("auto", "actuator-roll", "as-is")
 
 
-class TrackedFrameModel:
-    """The FE model seen through the tracker's registration, with the registration's 6
-    nuisance parameters refined against each simulated state. ``model(params)`` returns
-    the FE pins
+def _surface_frames(X: np.ndarray, size: tuple[float, float, float], h: float
+                    ) -> tuple[np.ndarray, float]:
+    """Auxiliary material points for the surface normal at each pin: for a pin on a face of
+    the box ``[0, size]``, the points ``X +- h t1`` and ``X +- h t2`` along the face's two
+    tangent axes (clipped to the box), in the order (+t1, -t1, +t2, -t2), as (4P, 3); and
+    the per-pin sign that makes ``cross(t1, t2)`` the outward normal (P,)."""
+    X = np.asarray(X, float)
+    L = np.asarray(size, float)
+    d = np.minimum(np.abs(X), np.abs(L - X))              # distance to each pair of faces
+    axis = np.argmin(d, axis=1)
+    out = np.zeros((4, len(X), 3))
+    sign = np.ones(len(X))
+    for i, (x, a) in enumerate(zip(X, axis)):
+        t1, t2 = [k for k in range(3) if k != a]
+        e1, e2 = np.eye(3)[t1], np.eye(3)[t2]
+        for j, v in enumerate((h * e1, -h * e1, h * e2, -h * e2)):
+            out[j, i] = np.clip(x + v, 0.0, L)
+        outward = np.eye(3)[a] * (1.0 if abs(L[a] - x[a]) < abs(x[a]) else -1.0)
+        sign[i] = np.sign(np.cross(e1, e2) @ outward)
+    return out.reshape(-1, 3), sign
 
+
+class TrackedFrameModel:
+    """The FE model as the tracker reports it. ``model(params)`` returns the FE pins
+
+    0. raised by ``pin_height`` mm along the deformed surface's outward normal (what is
+       tracked is the centre of a pin's head, ``[pins] height_mm`` of the experiment
+       file); the FE model must then carry the auxiliary points of
+       :meth:`with_pin_height` after the pins;
     1. passed through :func:`tracking.register.apply_actuator_roll` (the roll about the pin
        row that puts the pins beside the actuator on a straight +z path, as
-       ``softscope track`` does to the recording): without it the pins' real sideways
-       motion there (the width contracts as the beam stretches: 0.47 deg of roll on the
-       experiment beam) reads as a misfit and biases the fit;
-    2. moved by the small rigid motion (rotation vector about the pins' centroid, rad;
-       translation, mm) that best fits them to the observed ``y`` weighted by ``sigma``
-       (variable projection: the nuisance parameters are solved for in closed loop at
-       every simulation, so the optimiser and the Jacobian see the profiled misfit and no
-       simulation is spent on them). It takes out what the tracker's clamp condition
-       leaves uncertain (measured 0.014 mm of translation, 0.005 deg on the experiment
-       beam); ``registration(params)`` reports it.
+       ``softscope track`` does to the recording) when ``actuator_x`` is given: without it
+       the pins' real sideways motion there (the width contracts as the beam stretches:
+       0.47 deg of roll on the experiment beam) reads as a misfit and biases the fit;
+    2. then moved by the small rigid motion (rotation vector about the pins' centroid,
+       rad; translation, mm) that best fits them to the observed ``y`` weighted by
+       ``sigma`` (variable projection: the registration's 6 nuisance parameters are solved
+       for at every simulation, so the optimiser and the Jacobian see the profiled misfit
+       and no simulation is spent on them). It takes out what the tracker's clamp
+       condition leaves uncertain (measured 0.014 mm of translation, 0.005 deg on the
+       experiment beam); ``registration(params)`` reports it.
 
     Picklable.
     """
 
-    def __init__(self, model: Any, pins_X: np.ndarray, actuator_x: float,
-                 y: np.ndarray | None = None, sigma: np.ndarray | None = None):
+    def __init__(self, model: Any, pins_X: np.ndarray, actuator_x: float | None,
+                 y: np.ndarray | None = None, sigma: np.ndarray | None = None,
+                 pin_height: float = 0.0, normal_sign: np.ndarray | None = None):
         self.model = model
         self.problem = getattr(model, "problem", None)
         self.X = np.asarray(pins_X, float)
-        self.actuator_x = float(actuator_x)
+        self.actuator_x = None if actuator_x is None else float(actuator_x)
         self.y = None if y is None else np.asarray(y, float)
         self.w = None if y is None else 1.0 / np.where(
             np.isfinite(sigma) & (np.asarray(sigma) > 0), sigma, 1.0)
+        self.pin_height = float(pin_height)
+        self.normal_sign = None if normal_sign is None else np.asarray(normal_sign, float)
+
+    @staticmethod
+    def with_pin_height(problem: Any, size: tuple[float, float, float], height: float,
+                        step_mm: float = 0.5) -> tuple[Any, np.ndarray]:
+        """``problem`` with the auxiliary surface points for the pins' normals appended
+        to its pins (when ``height > 0``), and the normals' orientation signs."""
+        import dataclasses
+
+        X = np.asarray(problem.pins, float).reshape(-1, 3)
+        if height <= 0:
+            return problem, np.ones(len(X))
+        aux, sign = _surface_frames(X, size, step_mm)
+        pins = np.concatenate([X, aux])
+        return dataclasses.replace(problem, pins=tuple(map(tuple, pins))), sign
+
+    def pins(self, out: dict) -> np.ndarray:
+        """The tracked points in the true specimen frame (step 0 only): (F, P, 3)."""
+        allp = np.asarray(out["pins"], float)
+        P = len(self.X)
+        S = allp[:, :P]
+        if self.pin_height and allp.shape[1] >= 5 * P:
+            a = allp[:, P:].reshape(allp.shape[0], 4, P, 3)
+            n = np.cross(a[:, 0] - a[:, 1], a[:, 2] - a[:, 3])
+            n *= (self.normal_sign if self.normal_sign is not None else 1.0)[None, :, None]
+            n /= np.linalg.norm(n, axis=-1, keepdims=True)
+            S = S + self.pin_height * n
+        return S
 
     def _registered(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from scipy.optimize import least_squares
@@ -90,8 +144,10 @@ class TrackedFrameModel:
         from calibration.camera import rodrigues
         from tracking.register import apply_actuator_roll
 
-        S = apply_actuator_roll(S, self.X, self.actuator_x)
         q = np.zeros(6)
+        if self.actuator_x is None:
+            return S, q
+        S = apply_actuator_roll(S, self.X, self.actuator_x)
         if self.y is None or S.shape != self.y.shape:
             return S, q
         ok = np.isfinite(self.y).all(-1) & np.isfinite(S).all(-1)
@@ -107,19 +163,37 @@ class TrackedFrameModel:
 
     def __call__(self, params: dict) -> dict:
         out = dict(self.model(params))
-        out["pins"], _ = self._registered(np.asarray(out["pins"], float))
+        out["pins"], _ = self._registered(self.pins(out))
         return out
 
     def registration(self, params: dict) -> dict[str, Any]:
         """The roll rule's angle and the refined rigid motion at ``params``."""
         from tracking.register import actuator_roll_angle
 
-        S = np.asarray(self.model(params)["pins"], float)
-        roll = actuator_roll_angle(S, self.X, self.actuator_x)
+        S = self.pins(self.model(params))
+        roll = 0.0 if self.actuator_x is None else actuator_roll_angle(S, self.X,
+                                                                        self.actuator_x)
         _, q = self._registered(S)
         return {"rule_roll_deg": float(np.degrees(roll)),
                 "rotation_deg": [float(v) for v in np.degrees(q[:3])],
                 "translation_mm": [float(v) for v in q[3:]]}
+
+
+def observation_model(exp: Any, problem: Any, *, actuator_x: float | None = None,
+                      y: np.ndarray | None = None, sigma: np.ndarray | None = None) -> Any:
+    """The experiment's FE model on ``problem`` as the tracker reports it (see
+    :class:`TrackedFrameModel`): the pins' declared head height, and the tracker's roll
+    rule with the profiled registration when ``actuator_x`` is given. The plain
+    ``ForwardModel`` when neither applies."""
+    from fem.forward import ForwardModel
+
+    h = float(exp.pins.height_mm or 0.0)
+    if actuator_x is None and h <= 0:
+        return ForwardModel(problem)
+    size = (exp.specimen.length_mm, exp.specimen.width_mm, exp.specimen.thickness_mm)
+    prob, sign = TrackedFrameModel.with_pin_height(problem, size, h)
+    return TrackedFrameModel(ForwardModel(prob), exp.tracked_points_rest, actuator_x, y, sigma,
+                             pin_height=h, normal_sign=sign)
 
 
 def frame_rule(observed: str | Path, frame: str = "auto") -> tuple[str, str]:
@@ -377,7 +451,6 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     dict
         The content of ``result.json``.
     """
-    from fem.forward import ForwardModel
     from inversion import ObservationBlock, Observations, optimize
     from softscope.experiment import load_experiment
 
@@ -432,10 +505,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
             raise InputError(f"{exp_path}: the trajectories' roll was fixed by the actuator "
                              "but the experiment has no pusher or lifted clamp")
 
-    def observed_as(m: Any) -> Any:
-        return m if act_x is None else TrackedFrameModel(m, exp.pins_X, act_x, y, s)
-
-    model = observed_as(ForwardModel(problem))
+    model = observation_model(exp, problem, actuator_x=act_x, y=y, sigma=s)
     check = None
     if check_mesh is not None:
         cp = exp.to_problem(mesh=check_mesh, levels=levels)
@@ -444,7 +514,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                              "inversion's own mesh: give a finer one")
         import dataclasses
 
-        check = observed_as(ForwardModel(dataclasses.replace(cp, blend=problem.blend)))
+        check = observation_model(exp, dataclasses.replace(cp, blend=problem.blend),
+                                  actuator_x=act_x, y=y, sigma=s)
     space = exp.space()
     executor: Any
     if scheduler:
@@ -496,7 +567,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                   "material": problem.material, "inclusion": problem.inclusion,
                   "blend": problem.blend,
                   "check_mesh": None if check is None else list(check.problem.mesh),
-                  "frame": frame_doc,
+                  "frame": frame_doc, "pin_height_mm": float(exp.pins.height_mm or 0.0),
                   "defaults": dict(problem.defaults)},
         "executor": scheduler or (f"{workers} local processes" if workers > 1
                                   else "in-process"),
