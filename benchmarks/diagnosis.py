@@ -17,6 +17,7 @@ chi2/dof before and after, and the error of E_a/E_b (and E_b) before and after.
     python3 benchmarks/diagnosis.py                 # the whole matrix, seed 0 (+ controls)
     python3 benchmarks/diagnosis.py --quick         # gravity, one control, the glued pin
     python3 benchmarks/diagnosis.py --seeds 0 1 --keep /tmp/diag-bench
+    python3 benchmarks/diagnosis.py --keep /tmp/diag-bench --rediagnose   # diagnosis only
 
 The last line: ``diagnosis: named_first=<k>/<n> false_alarms=<k>/<m>
 chi2_after_median=<x>``.
@@ -84,8 +85,11 @@ def render(out: Path, effects: dict[str, float], seed: int, *, calibration: bool
 
 def run_case(work: Path, name: str, effects: dict[str, float], seed: int, calib: Path | None,
              *, exclude: tuple[str, ...] = (), read_noise: float = 0.8, budget: int = 40,
-             workers: int = 2, mesh=None, levels: int = 32, say=print) -> dict[str, Any]:
-    """Render (if needed) and run one case; returns its row of the table."""
+             workers: int = 2, mesh=None, levels: int = 32, say=print,
+             rediagnose: bool = False) -> dict[str, Any]:
+    """Render (if needed) and run one case; returns its row of the table. ``rediagnose``:
+    keep the case's run folder (calibration, tracking, inversion cached) and redo only the
+    diagnosis (and what follows it)."""
     from softscope.pipeline import run
 
     t0 = time.time()
@@ -101,10 +105,12 @@ def run_case(work: Path, name: str, effects: dict[str, float], seed: int, calib:
     t1 = time.time()
     # a fresh run folder: the recording is reused, the run is not (a stale inversion
     # journal from other code would be refused)
-    shutil.rmtree(work / name / "run", ignore_errors=True)
+    if not (rediagnose and (work / name / "run" / "invert" / "result.json").exists()):
+        shutil.rmtree(work / name / "run", ignore_errors=True)
     res = run(exp, out=work / name / "run", workers=workers, budget=budget, seed=0,
               mesh=mesh, levels=levels, diagnose=True, exclude=exclude, report=False,
-              rerun=False, truth=data / "truth.json", **kw)
+              rerun=False, truth=data / "truth.json",
+              redo=("diagnose",) if rediagnose else (), **kw)
     t_run = time.time() - t1
     diag = json.loads((work / name / "run" / "diagnose" / "diagnosis.json").read_text())
     truth = json.loads((data / "truth.json").read_text())
@@ -207,6 +213,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ap.add_argument("--levels", type=int, default=32, help="inversion lift levels")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    ap.add_argument("--rediagnose", action="store_true",
+                    help="with --keep: reuse each case's calibration, tracking and inversion "
+                         "and redo only its diagnosis (after a change to the diagnosis)")
     ap.add_argument("--report", nargs="+", metavar="JSON",
                     help="print the table and last line of rows written by --json (several "
                          "files: their rows in order, a later row replacing an earlier one "
@@ -233,7 +242,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             t0 = time.time()
             try:
                 row = run_case(work, name, effects, seed, calib, budget=args.budget,
-                               workers=args.workers, levels=args.levels, **extra)
+                               workers=args.workers, levels=args.levels,
+                               rediagnose=args.rediagnose, **extra)
             except Exception as exc:  # noqa: BLE001 - a failed case is a row, not the end
                 print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
                 continue

@@ -103,6 +103,12 @@ LIBRARY: tuple[Candidate, ...] = (
 )
 
 
+def _allowed(q: EffectParameter) -> float:
+    """The physical direction from a one-sided parameter's null: +1 (density >= 0) or -1
+    (Poisson's ratio <= 0.5)."""
+    return 1.0 if abs(q.upper - q.null) >= abs(q.lower - q.null) else -1.0
+
+
 def library(exclude: Sequence[str] = ()) -> tuple[Candidate, ...]:
     unknown = set(exclude) - {c.name for c in LIBRARY}
     if unknown:
@@ -533,7 +539,7 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
              candidates: Sequence[Candidate] | None = None, alpha: float = 0.01,
              lift: np.ndarray | None = None, refit_top: int = 2, max_effects: int = 2,
              executor=None, pins_block: str = "pins", max_iter: int = 4,
-             polish_base: int = 0, model_sigma: np.ndarray | None = None,
+             polish_base: int = 0, model_sigma: np.ndarray | Callable | None = None,
              systematic: float = 0.0, cheap: Sequence[str] | None = None,
              refit_ratio: float = 0.25, refresh: Callable[[dict], bool] | None = None,
              progress: Callable[[str], None] | None = None) -> Diagnosis:
@@ -551,7 +557,9 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
     lift : the reported lift per frame (T,), to name the load phases.
     polish_base : Gauss-Newton iterations on the base parameters before the detection
         (0: take ``fit`` as the base fit).
-    model_sigma : (T, P, 3) mm, a model-error sigma added in quadrature to the pins' sigma.
+    model_sigma : (T, P, 3) mm, a model-error sigma added in quadrature to the pins' sigma;
+        or ``params -> (T, P, 3)``: evaluated at the start and again after the polish (the
+        weights then follow the polished fit).
     systematic : the measurement's systematic error as a fraction of its sigma, added in
         quadrature (errors smooth in space and time, which the structure test cannot tell
         from physics; 0 = the sigmas are honest and the errors white).
@@ -592,13 +600,24 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         J[:, k] = (rk - r0) / h0[k]
 
     # ---------------- noise
-    scale, noise = _noise_scale(r0, observations, pins_block, model_sigma, systematic)
+    sigma_of = model_sigma if callable(model_sigma) else (lambda params: model_sigma)
+    scale, noise = _noise_scale(r0, observations, pins_block, sigma_of(base), systematic)
     r = r0 * scale
     Js = J * scale[:, None]
     if polish_base:
         say("base fit: polishing the base parameters")
         base, r, Js, _, _ = _gauss_newton(ev, co0, base, r, Js, scale, polish_base,
                                           say=say, cheap=cheap)
+        if callable(model_sigma):
+            # the model-error sigma follows the polished fit (a correction the data scale
+            # down is not an uncertainty of that size): re-weight, and polish once more
+            new, noise = _noise_scale(r0, observations, pins_block, sigma_of(base),
+                                      systematic)
+            r = r / scale * new
+            Js = Js / scale[:, None] * new[:, None]
+            scale = new
+            base, r, Js, _, _ = _gauss_newton(ev, co0, base, r, Js, scale, 2, say=say,
+                                              cheap=cheap, exact_end=False)
     blk = pins_block in observations.names
 
     def split_pins(vec):
@@ -675,7 +694,7 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
             except np.linalg.LinAlgError:
                 T = 0.0
             kept = float(np.linalg.norm(St) / max(np.linalg.norm(S), 1e-300))
-            if c.one_sided and c.dim == 1 and U[0] < 0:
+            if c.one_sided and c.dim == 1 and U[0] * _allowed(c.parameters[0]) < 0:
                 T = 0.0  # the data ask for the unphysical direction
             pval = float(stats.chi2.sf(T, c.dim))
             if c.one_sided and c.dim == 1:

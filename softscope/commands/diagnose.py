@@ -489,8 +489,12 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
             for n in scale_names:
                 extra.append(Real(n, 0.0, 3.0))
                 fit0[n] = 1.0
-            model_sigma = model_error_fraction * np.sqrt(sum(c ** 2
-                                                             for c in correction.values()))
+            base_corrections = dict(correction)
+
+            def model_sigma(params):
+                """fraction x |the correction as fitted| (per refined mesh, its factor)."""
+                return model_error_fraction * np.sqrt(sum(
+                    (float(params.get(k, 1.0)) * c) ** 2 for k, c in base_corrections.items()))
         fit_space = Space(list(space.parameters) + extra)
 
         def refresh(params) -> bool:
@@ -547,7 +551,8 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         "correction_rms_mm": {k: float(np.sqrt(np.mean(v ** 2)))
                               for k, v in correction.items()},
         "correction_max_mm": {k: float(np.abs(v).max()) for k, v in correction.items()},
-        "model_sigma": f"{model_error_fraction:g} x |correction| in quadrature",
+        "model_sigma": f"{model_error_fraction:g} x |correction x its factor after the "
+                       "polish| in quadrature",
         "correction_rms_after_effects_mm": refreshed,
         "scale": {k: {"before": d.params_before.get(k), "after": d.params_after.get(k)}
                   for k in scale_names}}
