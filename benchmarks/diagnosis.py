@@ -158,16 +158,19 @@ def matrix(seeds: list[int], quick: bool) -> list[tuple[str, dict[str, float], i
 
     cases: list[tuple[str, dict[str, float], int, dict]] = []
     for s in seeds:
-        effs = ["gravity"] if quick else ["gravity", "camera_time_offset", "clamp_slip",
-                                          "actuator_error", "membrane_offset"]
-        for e in effs:
-            cases.append((f"{e}-s{s}", {e: EFFECTS[e].default}, s, {}))
+        # gravity first (its recording carries the calibration), then the controls (a false
+        # alarm shows early), then the other effects
+        cases.append((f"gravity-s{s}", {"gravity": EFFECTS["gravity"].default}, s, {}))
         cases.append((f"control-s{s}", {}, s, {}))
+        if not quick:
+            cases.append((f"control-s{s + 100}", {}, s + 100, {}))
+            cases.append((f"control-noisy-s{s}", {}, s, {"read_noise": 2.5}))
+            for e in ("camera_time_offset", "clamp_slip", "actuator_error",
+                      "membrane_offset"):
+                cases.append((f"{e}-s{s}", {e: EFFECTS[e].default}, s, {}))
         cases.append((f"pin_misplaced-s{s}", {"pin_misplaced": 1.0}, s,
                       {"exclude": ("pin_offset",)}))
         if not quick:
-            cases.append((f"control-noisy-s{s}", {}, s, {"read_noise": 2.5}))
-            cases.append((f"control-s{s + 100}", {}, s + 100, {}))
             # the slow ones last (the viscoelastic truth and model are rate-dependent)
             for e in ("compressibility", "viscoelastic"):
                 cases.append((f"{e}-s{s}", {e: EFFECTS[e].default}, s, {}))

@@ -492,9 +492,13 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
             base_corrections = dict(correction)
 
             def model_sigma(params):
-                """fraction x |the correction as fitted| (per refined mesh, its factor)."""
-                return model_error_fraction * np.sqrt(sum(
-                    (float(params.get(k, 1.0)) * c) ** 2 for k, c in base_corrections.items()))
+                """fraction x |the corrections as fitted|, each factor capped at 1: a factor
+                the data scale down shrinks the uncertainty, one they push beyond 1 (an
+                extrapolation past the refined mesh, or missing physics the correction
+                absorbs) must not widen it."""
+                return model_error_fraction * np.abs(sum(
+                    min(max(float(params.get(k, 1.0)), 0.0), 1.0) * c
+                    for k, c in base_corrections.items()))
         fit_space = Space(list(space.parameters) + extra)
 
         def refresh(params) -> bool:
@@ -551,8 +555,8 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         "correction_rms_mm": {k: float(np.sqrt(np.mean(v ** 2)))
                               for k, v in correction.items()},
         "correction_max_mm": {k: float(np.abs(v).max()) for k, v in correction.items()},
-        "model_sigma": f"{model_error_fraction:g} x |correction x its factor after the "
-                       "polish| in quadrature",
+        "model_sigma": f"{model_error_fraction:g} x |sum of the corrections x their factors "
+                       "after the polish (capped at 1)| in quadrature",
         "correction_rms_after_effects_mm": refreshed,
         "scale": {k: {"before": d.params_before.get(k), "after": d.params_after.get(k)}
                   for k in scale_names}}
