@@ -277,6 +277,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         if pend:
             runner.run(pend)
         # 2. design + BO batches
+        n_bo_before = sum(1 for t in opt.trials if t.phase in ("design", "bo"))
         while True:
             asked = sum(1 for t in opt.trials if t.phase in ("design", "bo"))
             q = min(opt.batch_size, n_bo - asked)
@@ -299,9 +300,27 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         # 3. polish. The BO best may sit in a local minimum's basin: when a run ends and
         # budget is left, restart from the next distinct good point; keep the best.
         if polish and p and polish_budget > 0:
-            evaluate, counter = runner.evaluator("polish")
-            # the polish counter counts this phase's trials, the journal's earlier ones
-            # included (on resume): cap it against the trials of the other phases only
+            evaluate_asked, count_asked = runner.evaluator("polish")
+            # The polish counter counts this phase's trials, the journal's earlier ones
+            # included, when they are asked again: an interrupted run's resume replays its
+            # path (same BO trials, same starts) to the same stop. A resume with a larger
+            # budget takes another path (it ran more BO batches, so other starts): its
+            # earlier polish trials are never asked again yet are simulations spent, and
+            # still count, or the polish would overrun the budget and leave nothing for
+            # the identifiability Jacobian.
+            replay = n_bo_before == sum(1 for t in opt.trials if t.phase in ("design", "bo"))
+            old = set() if replay else {np.asarray(t.z, dtype=float).tobytes()
+                                        for t in opt.trials if t.phase == "polish"}
+            asked: set[bytes] = set()
+
+            def evaluate(Z: Sequence[np.ndarray]) -> list:
+                asked.update(np.asarray(z, dtype=float).tobytes() for z in Z)
+                return evaluate_asked(Z)
+
+            def counter() -> int:
+                return count_asked() + len(old - asked)
+
+            # cap it against the trials of the other phases only
             others = sum(1 for t in opt.trials if t.phase not in ("polish", "scan"))
             cap = min(polish_budget, budget - others)
             starts = _diverse_starts(bo_trials, space, polish_starts)
@@ -362,10 +381,14 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                 def scan_chi2(Z: Sequence[np.ndarray]) -> list:
                     return [None if r is None else float(r @ r) for r in evaluate(Z)]
 
+                # every simulation in the journal counts against the budget (the
+                # Jacobian's, a previous run's); asking for a known point again is free
+                runner._refresh()
                 report = analyze(space, z_best, jac, r_best, active,
                                  scan=scan_chi2 if scan else None, trials=lambda: opt.trials,
-                                 scan_budget=max(budget - sum(
-                                     1 for t in opt.trials if t.phase != "scan"), 0))
+                                 scan_budget=max(budget - len(opt.trials), 0),
+                                 known=lambda z: np.asarray(z, dtype=float).tobytes()
+                                 in runner._cache)
                 if check is not None:
                     try:
                         r_chk = obs.residuals(check(space.from_search(z_best)))

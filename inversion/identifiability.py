@@ -294,7 +294,8 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
             trials: Sequence[Trial] | Callable[[], Sequence[Trial]] = (),
             flat_fraction: float = 0.05, delta_chi2: float = 1.0,
             scan_fractions: Sequence[float] = SCAN_FRACTIONS,
-            scan_budget: int | None = None) -> IdentifiabilityReport:
+            scan_budget: int | None = None,
+            known: Callable[[np.ndarray], bool] | None = None) -> IdentifiabilityReport:
     """Identifiability report at the optimum ``z``.
 
     Parameters
@@ -322,6 +323,9 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
     scan_budget : int or None
         Most simulations the scans may run; if they need more, the extents come from the
         quadratic model and a note says so.
+    known : callable or None
+        ``known(z) -> bool``: the point was simulated already (a journal's trial), so a
+        scan asking for it again costs nothing against ``scan_budget``.
     """
     z = np.asarray(z, dtype=float)
     active = np.asarray(active, dtype=int)
@@ -375,8 +379,9 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
                         zz[active] = np.clip(za + f * tmax * v, lo, hi)
                         requests.append(zz)
                         meta.append((k, side, f * tmax))
-        if scan_budget is not None and len(requests) > scan_budget:
-            notes.append(f"note: flat directions not scanned ({len(requests)} simulations "
+        n_new = len(requests) if known is None else sum(1 for z in requests if not known(z))
+        if scan_budget is not None and n_new > scan_budget:
+            notes.append(f"note: flat directions not scanned ({n_new} simulations "
                          f"needed, {scan_budget} left in the budget): extents from the "
                          f"quadratic model")
             requests, meta = [], []

@@ -90,3 +90,24 @@ def test_kill_minus_nine_then_resume(tmp_path):
     np.testing.assert_array_equal(np.array([t.z for t in res.trials]),
                                   np.array([t.z for t in ref.trials]))
     assert res.best_loss == ref.best_loss
+
+
+def test_resume_with_a_larger_budget_stays_within_it_and_assesses_the_fit(tmp_path):
+    """A finished run resumed with a larger budget runs more BO batches and so polishes from
+    another start: its earlier polish simulations are never asked for again, yet they were
+    spent. They count, so the run ends within the new budget with simulations left for the
+    identifiability Jacobian (before: 636 simulations on a budget of 420 and 'identifiability
+    not assessed' on the six-parameter experiment beam)."""
+    from inversion.problems import Branin
+
+    path = str(tmp_path / "j.sqlite")
+    prob = Branin()
+    opts = dict(batch_size=4, n_initial=8, executor="serial", seed=3, polish=True)
+    first = optimize(prob, prob.space, prob.observations(), journal=path, budget=40, **opts)
+    assert first.n_evaluations <= 40
+    again = optimize(prob, prob.space, prob.observations(), journal=path, budget=80, **opts)
+    with Journal(path) as j:
+        done = [t for t in j.load() if t.status != "pending"]
+    assert len(done) == again.n_evaluations <= 80, (len(done), again.n_evaluations)
+    assert again.identifiability is not None
+    assert set(again.status.values()) != {"not assessed"}
