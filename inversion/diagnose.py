@@ -721,8 +721,10 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                 # its linearised drop is less than half of what the accepted one achieved
                 rank_row["refit_skipped"] = "its score is far below the drop already found"
                 continue
-            if row["score"] < 0.25 * excess:
-                # acceptance needs half the excess: its linearised drop is half of that
+            if row["score"] < 0.05 * excess:
+                # acceptance needs half the excess, its linearised drop is a tenth of that
+                # (a response far from linear can realise a few times its score: the raised
+                # membrane's refit gained 3 x, and a quarter of the excess skipped it)
                 rank_row["refit_skipped"] = "its score cannot explain the misfit"
                 continue
             say(f"refitting with {c.name}")

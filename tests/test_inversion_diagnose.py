@@ -114,3 +114,29 @@ def test_each_library_effect_is_named_first(effect, params, key, truth):
     assert d.found and d.found[0]["effect"] == effect, d.summary()
     assert abs(d.found[0]["values"][key] / truth - 1) < 0.2
     assert d.chi2_after / d.dof_after < 1.5
+
+
+def test_one_sided_effect_below_its_null_is_named():
+    """Poisson's ratio is one-sided downwards (null 0.5, bounds 0.3-0.5): the score test
+    must take that direction as the physical one (it once zeroed the score of any one-sided
+    effect whose data asked for a value below the null)."""
+    def sim(p):
+        out = simulate({k: v for k, v in p.items() if k != "nu"})
+        lift = lift_of(TIMES)
+        z = 2.0 * (0.5 - p.get("nu", 0.5)) * (lift[:, None] / 30) * np.sin(2 * np.pi * X)[None]
+        out["pins"] = out["pins"].copy()
+        out["pins"][..., 2] += z
+        return out
+
+    rng = np.random.default_rng(4)
+    y = sim({"E_a": 1.2e8, "nu": 0.45})["pins"] + SIGMA * rng.standard_normal((T_FRAMES,
+                                                                             N_PINS, 3))
+    obs = Observations([ObservationBlock("pins", y, SIGMA)])
+    res = optimize.least_squares(lambda z: obs.residuals(sim({"E_a": 10 ** z[0]})), [8.3],
+                                 diff_step=1e-6)
+    d = diagnose(sim, obs, SPACE, {"E_a": float(10 ** res.x[0])}, lift=lift_of(TIMES),
+                 candidates=[c for c in library() if c.name in ("compressibility", "gravity")])
+    assert d.found and d.found[0]["effect"] == "compressibility", d.summary()
+    assert abs(d.found[0]["values"]["nu"] - 0.45) < 0.01
+    rank = {r["effect"]: r for r in d.ranking}
+    assert rank["compressibility"]["score"] > 100
