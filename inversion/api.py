@@ -276,8 +276,13 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         pend = opt.pending()
         if pend:
             runner.run(pend)
-        # 2. design + BO batches
+        # 2. design + BO batches. A finished run resumed with a larger budget continues:
+        # its BO phase has ended (a polish ran), so no new BO batches; what the larger
+        # budget adds goes to the polish, from the best point found so far.
         n_bo_before = sum(1 for t in opt.trials if t.phase in ("design", "bo"))
+        cont = n_bo > n_bo_before and any(t.phase in ("polish", "scan") for t in opt.trials)
+        if cont:
+            n_bo = n_bo_before
         while True:
             asked = sum(1 for t in opt.trials if t.phase in ("design", "bo"))
             q = min(opt.batch_size, n_bo - asked)
@@ -300,30 +305,29 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         # 3. polish. The BO best may sit in a local minimum's basin: when a run ends and
         # budget is left, restart from the next distinct good point; keep the best.
         if polish and p and polish_budget > 0:
-            evaluate_asked, count_asked = runner.evaluator("polish")
-            # The polish counter counts this phase's trials, the journal's earlier ones
-            # included, when they are asked again: an interrupted run's resume replays its
-            # path (same BO trials, same starts) to the same stop. A resume with a larger
-            # budget takes another path (it ran more BO batches, so other starts): its
-            # earlier polish trials are never asked again yet are simulations spent, and
-            # still count, or the polish would overrun the budget and leave nothing for
-            # the identifiability Jacobian.
-            replay = n_bo_before == sum(1 for t in opt.trials if t.phase in ("design", "bo"))
-            old = set() if replay else {np.asarray(t.z, dtype=float).tobytes()
-                                        for t in opt.trials if t.phase == "polish"}
-            asked: set[bytes] = set()
-
-            def evaluate(Z: Sequence[np.ndarray]) -> list:
-                asked.update(np.asarray(z, dtype=float).tobytes() for z in Z)
-                return evaluate_asked(Z)
-
-            def counter() -> int:
-                return count_asked() + len(old - asked)
-
-            # cap it against the trials of the other phases only
+            evaluate, count_asked = runner.evaluator("polish")
+            # the polish counter counts this phase's trials, the journal's earlier ones
+            # included when they are asked again (an interrupted run's resume replays its
+            # path to the same stop); cap it against the trials of the other phases only
+            counter = count_asked
             others = sum(1 for t in opt.trials if t.phase not in ("polish", "scan"))
             cap = min(polish_budget, budget - others)
             starts = _diverse_starts(bo_trials, space, polish_starts)
+            if cont:
+                # continuing: every simulation in the journal is spent; the new ones are
+                # what the budget has left after the identifiability's reserve
+                n_old = sum(1 for t in opt.trials if t.phase == "polish")
+
+                def counter() -> int:
+                    return sum(1 for t in opt.trials if t.phase == "polish") - n_old
+
+                cap = max(budget - len(opt.trials) - scan_reserve - jac_reserve, 0)
+                ok_all = [t for t in opt.trials if t.status == "ok"]
+                top = min(ok_all, key=lambda t: (t.loss, t.trial_id))
+                starts = [np.asarray(top.z, dtype=float)] + starts
+                if top.loss < best.loss:
+                    best = top
+                    z_best, r_best = np.asarray(top.z, dtype=float), top.residuals
             dof = max(obs.n_observed - p, 1)
             results = []
             try:

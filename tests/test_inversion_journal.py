@@ -93,11 +93,11 @@ def test_kill_minus_nine_then_resume(tmp_path):
 
 
 def test_resume_with_a_larger_budget_stays_within_it_and_assesses_the_fit(tmp_path):
-    """A finished run resumed with a larger budget runs more BO batches and so polishes from
-    another start: its earlier polish simulations are never asked for again, yet they were
-    spent. They count, so the run ends within the new budget with simulations left for the
-    identifiability Jacobian (before: 636 simulations on a budget of 420 and 'identifiability
-    not assessed' on the six-parameter experiment beam)."""
+    """A finished run resumed with a larger budget continues: no new BO batches (its BO
+    phase ended), the polish goes on from the best point so far, every simulation in the
+    journal counts, and the run ends within the new budget with simulations left for the
+    identifiability Jacobian (before: 636 simulations on a budget of 420, more BO batches,
+    and 'identifiability not assessed' on the six-parameter experiment beam)."""
     from inversion.problems import Branin
 
     path = str(tmp_path / "j.sqlite")
@@ -109,5 +109,7 @@ def test_resume_with_a_larger_budget_stays_within_it_and_assesses_the_fit(tmp_pa
     with Journal(path) as j:
         done = [t for t in j.load() if t.status != "pending"]
     assert len(done) == again.n_evaluations <= 80, (len(done), again.n_evaluations)
+    assert again.evaluations_by_phase.get("bo", 0) == first.evaluations_by_phase.get("bo", 0)
+    assert again.best_loss <= first.best_loss
     assert again.identifiability is not None
     assert set(again.status.values()) != {"not assessed"}
