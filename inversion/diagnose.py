@@ -736,10 +736,12 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                                                               scale, max_iter, st, say,
                                                               cheap)
             d_chi2 = chi2_cur - chi2_new
-            if c.one_sided and c.dim == 1 and d_chi2 < 0.5 * row["score"]:
+            still = stats.chi2.sf(chi2_new, max(r_cur.size - len(co.names), 1)) < alpha / 2
+            if c.one_sided and c.dim == 1 and (d_chi2 < 0.5 * row["score"] or still):
                 # the response is far from linear at the null (the refit from there did
-                # not realise the score): scan the effect across its range, the base
-                # parameters adjusted linearly, and refit from the best value
+                # not realise the score, or stopped with the misfit still not noise): scan
+                # the effect across its range, the base parameters adjusted linearly, and
+                # refit from the best value
                 scanned = _scan_refit(ev, co, c, current, r_cur, J_cur, scale, max_iter,
                                       say, cheap, chi2_new)
                 rank_row["scan"] = scanned["scan"] if scanned else None
