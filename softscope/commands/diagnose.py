@@ -115,7 +115,8 @@ class PipelineModel:
     """
 
     def __init__(self, problem, fine_problems=(), corrections=None, cameras=None,
-                 actuator_x: float | None = None, normal_step_mm: float = 0.5):
+                 actuator_x: float | None = None, normal_step_mm: float = 0.5,
+                 pin_height0: float = 0.0):
         import dataclasses
 
         from fem.forward import ForwardModel
@@ -134,6 +135,7 @@ class PipelineModel:
         self.corrections = {k: np.asarray(v, float) for k, v in (corrections or {}).items()}
         self.cameras = cameras
         self.actuator_x = actuator_x
+        self.pin_height0 = float(pin_height0)
         self._memo: dict[tuple, dict] = {}
 
     def __getstate__(self):
@@ -206,7 +208,8 @@ class PipelineModel:
             return {"pins": S}
         for k, c in self.corrections.items():
             S = S + obs.get(k, 1.0) * c
-        h = obs.get("pin_height", 0.0)
+        # the declared head height ([pins] height_mm) plus the candidate's own offset
+        h = self.pin_height0 + obs.get("pin_height", 0.0)
         if h:
             tx = allp[:, P:2 * P] - allp[:, 2 * P:3 * P]
             ty = allp[:, 3 * P:4 * P] - allp[:, 4 * P:5 * P]
@@ -441,8 +444,15 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         scale_names = [f"model_error_scale_{k + 1}" for k in range(len(fm_meshes))]
     sup, lifted = exp.supports()
     act = sup[lifted]
+    # the tracker's roll rule only for trajectories registered by it (softscope invert's
+    # --frame auto: trajectories.npz beside the CSV)
+    from softscope.commands.invert import frame_rule
+
+    rule, _ = frame_rule(obs_path)
     model = PipelineModel(problem, fine_problems, None, cameras,
-                          actuator_x=0.5 * (act.x_min + act.x_max))
+                          actuator_x=0.5 * (act.x_min + act.x_max)
+                          if rule == "actuator-roll" else None,
+                          pin_height0=float(exp.pins.height_mm or 0.0))
     # the factors are observation parameters: no FE solve of their own
     obs_params = tuple(OBSERVATION_PARAMETERS) + tuple(n for n in scale_names
                                                        if n not in OBSERVATION_PARAMETERS)
