@@ -732,7 +732,8 @@ def _fmt_value(v: Mapping[str, Any]) -> str:
     s = f"{val:.4g} {v.get('unit', '')}".strip()
     st = v.get("status")
     if v.get("factor"):
-        s += f" x/ {v['factor']:.3g}"
+        # a sigma factor x/ 1.0015 is +- 0.15 %: say it as a percentage
+        s += f" +- {(v['factor'] - 1) * 100:.2g} %"
     elif v.get("sigma") is not None:
         s += f" +- {v['sigma']:.2g}"
     if st and st != "identified":
@@ -775,17 +776,17 @@ def _summary(doc: Mapping[str, Any]) -> str:
         lines.append(line)
     names = list(doc.get("parameters", {}))
     if names:
-        head = f"  {'parameter':<12} {'base fit':>24}"
+        head = f"  {'parameter':<12} {'base fit':>26}"
         if dia:
-            head += f" {'after diagnosis':>24}"
+            head += f" {'after diagnosis':>34}"
         if truth:
             head += f" {'truth':>11} {'error base -> final':>20}"
         lines.append(head)
         bp = base.get("parameters", {})
         for k in names:
-            row = f"  {k:<12} {_fmt_value(bp[k]) if k in bp else '-':>24}"
+            row = f"  {k:<12} {_fmt_value(bp[k]) if k in bp else '-':>26}"
             if dia:
-                row += f" {_fmt_value(doc['parameters'][k]):>24}"
+                row += f" {_fmt_value(doc['parameters'][k]):>34}"
             if truth:
                 c = truth.get(k)
                 if c:
