@@ -196,20 +196,16 @@ def refined(ds: Path, truth: dict, r: dict, mesh=(40, 6, 4)) -> None:
     S = ForwardModel(exp.to_problem(mesh=mesh, levels=16))(p)["pins"]
     res = r["result"]
     sig = np.sqrt(np.einsum("fpii->fpi", res.cov))
-    act_x = res_actuator_x(exp)
-    Z, info = refine_registration(res.X, S, exp.pins_X, act_x, np.asarray(exp.load.lift_mm),
-                                  sig)
+    from tracking.experiment import ExperimentInfo
+
+    act_x = float(ExperimentInfo.from_experiment(exp).actuator_x)
+    Z, info = refine_registration(res.X, S, exp.tracked_points_rest, act_x,
+                                  np.asarray(exp.load.lift_mm), sig)
     T = np.asarray(truth["pins_mm"])
     e = float(np.sqrt(np.nanmean(np.sum((Z - T) ** 2, -1))))
     print(f"registration refined against the simulated state ({'x'.join(map(str, mesh))} "
           f"mesh at the truth's {', '.join(p)}; roll {info['roll_deg']:+.3f} deg, "
           f"{time.perf_counter() - t:.1f} s): 3D RMS {r['rms_3d_mm']:.4f} -> {e:.4f} mm")
-
-
-def res_actuator_x(exp) -> float:
-    from tracking.experiment import ExperimentInfo
-
-    return float(ExperimentInfo.from_experiment(exp).actuator_x)
 
 
 def main() -> None:

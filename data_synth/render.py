@@ -74,6 +74,27 @@ def _undistort_grid(K, dist, W, H, s, out_x, out_y):  # pragma: no cover - numba
 
 
 @njit(cache=True)
+def _coverage(radius, rho, rj, ri):  # pragma: no cover - numba
+    """Anti-aliased coverage of a round mark at a sample: a one-sample-wide linear ramp
+    across the rim, the sample's footprint measured from its two neighbours' distances
+    ``rj``, ``ri`` (in the mark's own units). <= 0: not covered."""
+    w = abs(rj - rho) + abs(ri - rho)
+    if w <= 0.0:
+        return -1.0
+    cov = 0.5 + (radius - rho) / w
+    return 1.0 if cov > 1.0 else cov
+
+
+@njit(cache=True)
+def _sphere_rho(px, py, cx, cy, cz, cc):  # pragma: no cover - numba
+    """Distance from a sphere's centre (cx, cy, cz), |c|^2 = cc, to the ray (px, py, 1);
+    also the ray's |d|^2 and d.c."""
+    dd = px * px + py * py + 1.0
+    b = px * cx + py * cy + cz
+    return np.sqrt(max(cc - b * b / dd, 0.0)), dd, b
+
+
+@njit(cache=True)
 def _paint_rho(w0, w1, iza, izb, izc, Ma, Mb, Mc, Pm, k):  # pragma: no cover - numba
     """Material-space distance to pin ``k`` of the point with screen barycentrics w0, w1."""
     w2 = 1.0 - w0 - w1
@@ -228,14 +249,9 @@ def _raster(xs, ys, i0, j0, img, zbuf, Vc, uvs, T, Nc, A, bias, cull, spec, ligh
                     v0 = ((xb - qx) * (yc - qy) - (xc - qx) * (yb - qy)) * inv_area
                     v1 = ((xc - qx) * (ya - qy) - (xa - qx) * (yc - qy)) * inv_area
                     ri = _paint_rho(v0, v1, iza, izb, izc, Ma, Mb, Mc, Pm, k)
-                    wf = abs(rj - rho) + abs(ri - rho)
-                    if wf <= 0.0:
-                        continue
-                    cv = 0.5 + (prad - rho) / wf
+                    cv = _coverage(prad, rho, rj, ri)
                     if cv <= 0.0:
                         continue
-                    if cv > 1.0:
-                        cv = 1.0
                     alb = cv * palb + (1.0 - cv) * alb
                 ndl = nx * light[0] + ny * light[1] + nz * light[2]
                 if ndl < 0.0:
@@ -295,14 +311,9 @@ def _raster_discs(xs, ys, i0, j0, img, zbuf, C, Nn, radius, vals, bias,
                                   cx, cy, cz, nx, ny, nz, nc)
                 ri, _ = _disc_rho(np.float64(xs[gi2, gj]), np.float64(ys[gi2, gj]),
                                   cx, cy, cz, nx, ny, nz, nc)
-                w = abs(rj - rho) + abs(ri - rho)
-                if w <= 0.0:
-                    continue
-                cov = 0.5 + (radius - rho) / w
+                cov = _coverage(radius, rho, rj, ri)
                 if cov <= 0.0:
                     continue
-                if cov > 1.0:
-                    cov = 1.0
                 if z - bias >= zbuf[I, J]:
                     continue
                 img[I, J] = cov * vals[p] + (1.0 - cov) * img[I, J]
@@ -333,27 +344,14 @@ def _raster_spheres(xs, ys, i0, j0, img, zbuf, C, radius, albedo, light, ambient
                 gj2 = gj + 1 if gj + 1 < Ws else gj - 1
                 px = np.float64(xs[gi, gj])
                 py = np.float64(ys[gi, gj])
-                dd = px * px + py * py + 1.0
-                b = px * cx + py * cy + cz
-                rho = np.sqrt(max(cc - b * b / dd, 0.0))
-                qx = np.float64(xs[gi, gj2])
-                qy = np.float64(ys[gi, gj2])
-                d2 = qx * qx + qy * qy + 1.0
-                b2 = qx * cx + qy * cy + cz
-                rj = np.sqrt(max(cc - b2 * b2 / d2, 0.0))
-                qx = np.float64(xs[gi2, gj])
-                qy = np.float64(ys[gi2, gj])
-                d2 = qx * qx + qy * qy + 1.0
-                b2 = qx * cx + qy * cy + cz
-                ri = np.sqrt(max(cc - b2 * b2 / d2, 0.0))
-                w = abs(rj - rho) + abs(ri - rho)
-                if w <= 0.0:
-                    continue
-                cov = 0.5 + (radius - rho) / w
+                rho, dd, b = _sphere_rho(px, py, cx, cy, cz, cc)
+                rj, _, _ = _sphere_rho(np.float64(xs[gi, gj2]), np.float64(ys[gi, gj2]),
+                                       cx, cy, cz, cc)
+                ri, _, _ = _sphere_rho(np.float64(xs[gi2, gj]), np.float64(ys[gi2, gj]),
+                                       cx, cy, cz, cc)
+                cov = _coverage(radius, rho, rj, ri)
                 if cov <= 0.0:
                     continue
-                if cov > 1.0:
-                    cov = 1.0
                 disc = b * b - dd * (cc - r2)
                 t = (b - np.sqrt(disc)) / dd if disc > 0.0 else b / dd
                 if t <= 0.0 or t >= zbuf[I, J]:

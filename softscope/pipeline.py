@@ -17,6 +17,7 @@ The same stages are the subcommands ``softscope calibrate``, ``track``, ``invert
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 import os
@@ -575,8 +576,6 @@ def _refine_frame(exp: Any, traj: Path, S: np.ndarray, fdir: Path) -> None:
                                 "direction of motion, pitch, yaw and translation from the "
                                 f"{info['near_rest_frames']} frames near rest")
     with csv_out.open("w", newline="") as fh:
-        import csv
-
         w = csv.writer(fh)
         w.writerow(["frame", "time_s", "pin", "x_mm", "y_mm", "z_mm", "sx_mm", "sy_mm",
                     "sz_mm"])
