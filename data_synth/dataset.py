@@ -119,8 +119,9 @@ class StereoRenderer:
     scene : the scene; truth : its truth; seed : noise and background seed;
     settings : :class:`RenderSettings`.
 
-    The right camera sees time ``t + camera_time_offset`` when that effect is on (the
-    truth is interpolated linearly between frames).
+    The right camera sees time ``t + camera_time_offset`` when that effect is on: the
+    truth's state at that instant, solved there by the FE truth (``Truth.exact``), linear
+    between frames for a truth that lacks it.
     """
 
     def __init__(self, scene: Scene, truth: Truth, seed: int = 0,

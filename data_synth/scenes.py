@@ -283,21 +283,10 @@ class LoadHistory:
 
     def lift_mm(self, t: np.ndarray | float) -> np.ndarray:
         """Prescribed lift (mm) at times ``t`` (s), any shape."""
-        t = np.asarray(t, float)
-        t1 = self.rest_before_s
-        t2 = t1 + self.ramp_up_s
-        t3 = t2 + self.hold_s
-        t4 = t3 + self.ramp_down_s
+        from fem.model import ramp_hold_lift
 
-        def ramp(a: np.ndarray) -> np.ndarray:
-            a = np.clip(a, 0.0, 1.0)
-            return a if self.shape == "linear" else a * a * (3 - 2 * a)
-
-        with np.errstate(divide="ignore", invalid="ignore"):
-            up = ramp((t - t1) / self.ramp_up_s) if self.ramp_up_s > 0 else (t >= t1) * 1.0
-            down = ramp((t - t3) / self.ramp_down_s) if self.ramp_down_s > 0 else (t >= t3) * 1.0
-        del t4
-        return self.amplitude_mm * np.where(t < t3, up, 1.0 - down)
+        return ramp_hold_lift(t, self.amplitude_mm, self.rest_before_s, self.ramp_up_s,
+                              self.hold_s, self.ramp_down_s, self.shape)
 
 
 @dataclass(frozen=True)

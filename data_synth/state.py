@@ -33,6 +33,9 @@ class Truth:
     params : the material and model parameters used (name -> value).
     effects : the concealed effects that were on (name -> magnitude).
     model : ``"fem"`` or ``"kinematic"``.
+    exact : states solved at other instants (a :class:`Truth` without ``exact``), such as
+        the right camera's when its clock runs late: :meth:`at` returns them exactly
+        instead of interpolating between frames.
     """
 
     times: np.ndarray
@@ -45,6 +48,7 @@ class Truth:
     params: dict[str, Any] = field(default_factory=dict)
     effects: dict[str, float] = field(default_factory=dict)
     model: str = "fem"
+    exact: "Truth | None" = None
 
     def check(self) -> "Truth":
         """Raise :class:`InputError` if the shapes disagree."""
@@ -65,6 +69,13 @@ class Truth:
             problems.append(f"triangles {tri.shape} must be (M, 3) indices into {N} vertices")
         if self.lift_mm is not None and np.asarray(self.lift_mm).shape != (F,):
             problems.append(f"lift_mm {np.asarray(self.lift_mm).shape} != (F={F},)")
+        if self.exact is not None:
+            ex = self.exact
+            if ex.exact is not None or np.asarray(ex.points).shape[1:] != pts.shape[1:] \
+                    or np.asarray(ex.pins).shape[1:] != np.asarray(self.pins).shape[1:]:
+                problems.append("exact states must match the frames' vertices and pins")
+            else:
+                ex.check()
         if problems:
             raise InputError("truth: " + "; ".join(problems))
         bad = [k for k in ("points", "pins", "pin_normals")
@@ -77,12 +88,22 @@ class Truth:
         return self
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float | None]:
-        """State at time ``t`` (s), linear in time between frames, held beyond the ends.
+        """State at time ``t`` (s): exact at a frame or at one of the ``exact`` states'
+        instants, otherwise linear in time between frames (held beyond the ends).
 
         Returns
         -------
         points (N, 3), pins (P, 3), pin_normals (P, 3) (renormalised), lift (mm or None).
         """
+        for src in (self, self.exact):
+            if src is None:
+                continue
+            ts = np.asarray(src.times, float)
+            k = int(np.argmin(np.abs(ts - t)))
+            if abs(ts[k] - t) <= 1e-9 * max(1.0, abs(t)):
+                lift = None if src.lift_mm is None else float(np.asarray(src.lift_mm)[k])
+                return (np.asarray(src.points)[k], np.asarray(src.pins)[k],
+                        np.asarray(src.pin_normals)[k], lift)
         times = np.asarray(self.times, float)
         if len(times) == 1 or t <= times[0]:
             i, a = 0, 0.0
@@ -121,4 +142,6 @@ def as_truth(obj: Any) -> Truth:
                  lift_mm=None if lift is None else np.asarray(lift, float),
                  params=dict(getattr(obj, "params", {}) or {}),
                  effects=dict(getattr(obj, "effects", {}) or {}),
-                 model=str(getattr(obj, "model", "fem"))).check()
+                 model=str(getattr(obj, "model", "fem")),
+                 exact=None if getattr(obj, "exact", None) is None
+                 else as_truth(obj.exact)).check()

@@ -18,12 +18,15 @@ Effects (magnitudes as in :data:`data_synth.scenes.EFFECTS`):
 - compressibility: Poisson's ratio = magnitude;
 - actuator_error: the real lift is (1 + m) times the reported one;
 - membrane_offset: the membrane sits ``m`` mm above the bottom face;
-- camera_time_offset: nothing here (the dataset writer shifts the right camera in time);
+- camera_time_offset: the truth is also solved at the late camera's instants
+  (``Truth.exact``), and the dataset writer renders the right camera from them;
 - pin_misplaced: the pin nearest x = 0.4 L sits ``m`` mm along +x from its nominal
   material position (outside the diagnosis's library: a gluing error).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from typing import Any
 
@@ -93,8 +96,8 @@ def problem_from_scene(scene: Scene, mesh: tuple[int, int, int] | None = None,
     times = scene.times
     # the frame times themselves are in the history, so that the lift at a frame is the
     # reported one exactly (a chord of the smoothstep would be a concealed actuator error)
-    t_hist = np.union1d(np.linspace(0.0, max(scene.duration_s, times[-1]), 4 * len(times) + 2),
-                        times)
+    t_hist = np.union1d(np.linspace(0.0, max(scene.duration_s, times[-1]),
+                                    20 * len(times) + 1), times)
     lift = scene.load.lift_mm(t_hist)
     defaults = {"E_b": scene.materials.E_b_pa}
     defaults.update(inc)
@@ -166,15 +169,39 @@ def simulate(scene: Scene, mesh: tuple[int, int, int] | None = None) -> Truth:
     """Solve the scene's FE truth and return it per frame (see :class:`Truth`)."""
     scene.validate()
     problem = problem_from_scene(scene, mesh)
+    dt = float(scene.effects.get("camera_time_offset", 0.0))
+    if dt:
+        # the late camera's instants are solved too, and are in the lift history
+        late = np.asarray(scene.times, float) + dt
+        t_hist = np.union1d(problem.lift_times, late)
+        problem = dataclasses.replace(
+            problem, frame_times=tuple(np.union1d(problem.frame_times, late)),
+            lift_times=tuple(t_hist), lift_mm=tuple(scene.load.lift_mm(t_hist)))
     fm = ForwardModel(problem)
     params = effect_parameters(scene)
     out = fm.predict(params, full_field=True)
     m = fm.mesh()
-    u = out["u"]
-    pins = out["pins"]
     full = fm.parameters(params)
-    lift_real = np.interp(scene.times, problem.lift_times,
-                          np.asarray(problem.lift_mm) * full["lift_scale"] + full["lift_offset"])
+    t_all = np.asarray(problem.frame_times, float)
+    lift_all = np.interp(t_all, problem.lift_times,
+                         np.asarray(problem.lift_mm) * full["lift_scale"] + full["lift_offset"])
+    normals_all = _pin_normals(fm, out["u"], true_pin_material(scene))
+    frames = np.asarray(scene.times, float)
+    own = np.searchsorted(t_all, frames)
+    exact = None
+    if len(t_all) > len(frames):
+        # camera_time_offset: the late camera's instants, solved rather than interpolated
+        # between frames (a chord of the motion would be a second, concealed error)
+        late = np.searchsorted(t_all, frames + dt)
+        exact = Truth(times=t_all[late], points=m.points[None] + out["u"][late],
+                      triangles=m.boundary_triangles(), X_ref=m.points.copy(),
+                      pins=out["pins"][late], pin_normals=normals_all[late],
+                      lift_mm=lift_all[late], model="fem")
+    u = out["u"][own]
+    pins = out["pins"][own]
+    lift_real = lift_all[own]
+    if "force" in out:
+        out["force"] = np.asarray(out["force"])[own]
     record: dict[str, Any] = {k: v for k, v in full.items()}
     record.update(material=problem.material, truth_mesh=list(problem.mesh),
                   mesh_cells=[len(np.unique(m.points[:, a])) - 1 for a in range(3)])
@@ -184,6 +211,6 @@ def simulate(scene: Scene, mesh: tuple[int, int, int] | None = None) -> Truth:
         record["force_N"] = np.asarray(out["force"], float).tolist()
     return Truth(times=np.asarray(scene.times, float), points=m.points[None] + u,
                  triangles=m.boundary_triangles(), X_ref=m.points.copy(), pins=pins,
-                 pin_normals=_pin_normals(fm, u, true_pin_material(scene)),
-                 lift_mm=lift_real,
-                 params=record, effects=dict(scene.effects), model="fem").check()
+                 pin_normals=normals_all[own], lift_mm=lift_real,
+                 params=record, effects=dict(scene.effects), model="fem",
+                 exact=exact).check()

@@ -92,6 +92,13 @@ class BeamProblem:
     ``levels``: for rate-independent models, solve at this many lift levels and
     interpolate (cubic spline in the lift) instead of solving every frame; 0 = every
     distinct lift.
+    ``follow_inclusion``: put a node plane on each of the inclusion's x ends (C_x - W_x,
+    C_x + W_x) at every parameter set (the nearest free plane moves onto it), so that no
+    cell is only partly inside the inclusion along x. No modulus blend gets such a cell
+    right (Voigt and geometric make it almost as stiff as a covered one, Reuss almost as
+    soft as an empty one), which biases fitted ends by up to a cell; a mesh that follows
+    them has no such bias. Each parameter set then has its own mesh (its set-up costs a
+    little per simulation).
     """
 
     length: float
@@ -113,6 +120,7 @@ class BeamProblem:
     levels: int = 20
     gravity_steps: int = 4
     tol: float = 1e-8
+    follow_inclusion: bool = False
 
     def __post_init__(self) -> None:
         for k in ("length", "width", "thickness"):
@@ -140,6 +148,8 @@ class BeamProblem:
         for k in self.defaults:
             _canonical(k)
         object.__setattr__(self, "defaults", dict(self.defaults))
+        if self.follow_inclusion and self.inclusion is None:
+            raise InputError("follow_inclusion needs an inclusion")
 
     def with_defaults(self, **kw: float) -> "BeamProblem":
         d = dict(self.defaults)
@@ -172,6 +182,50 @@ def _planes(n: int, length: float, breaks: Sequence[float]) -> np.ndarray:
         else:
             xs.append(b)
     return np.unique(np.asarray(xs))
+
+
+def _lift_curve(p: "BeamProblem"):
+    """The reported lift (mm) as a function of time: the table's values at its times, a
+    shape-preserving cubic (PCHIP) between them, held beyond its ends. Between table
+    points a chord would be a lift error of its own wherever the model is asked for the
+    lift off the table's times (a camera time offset, sub-steps in time)."""
+    t = np.asarray(p.lift_times, float)
+    v = np.asarray(p.lift_mm, float)
+    if len(t) < 3:
+        return lambda x: np.interp(x, t, v)
+    from scipy.interpolate import PchipInterpolator
+
+    f = PchipInterpolator(t, v, extrapolate=False)
+    return lambda x: f(np.clip(x, t[0], t[-1]))
+
+
+def _follow(xs: np.ndarray, ends: Sequence[float], fixed: Sequence[float]) -> np.ndarray:
+    """Planes ``xs`` with the nearest plane moved onto each of ``ends`` (never an end
+    plane or a ``fixed`` break; a plane is inserted when no movable plane lies within
+    half a neighbouring cell)."""
+    xs = np.array(xs, float)
+    L = xs[-1]
+    tol = 1e-9 * max(L, 1.0)
+    locked = np.zeros(len(xs), bool)
+    locked[[0, -1]] = True
+    for b in fixed:
+        locked |= np.abs(xs - b) < tol
+    for e in sorted(float(v) for v in ends):
+        if not tol < e < L - tol:
+            continue
+        d = np.abs(xs - e)
+        if d.min() < tol:
+            locked[np.argmin(d)] = True
+            continue
+        i = int(np.argmin(np.where(locked, np.inf, d)))
+        j = int(np.searchsorted(xs, e))  # xs[j-1] < e < xs[j]
+        if not locked[i] and i in (j - 1, j):
+            xs[i] = e
+            locked[i] = True
+        else:
+            xs = np.insert(xs, j, e)
+            locked = np.insert(locked, j, True)
+    return xs
 
 
 class ForwardModel:
@@ -211,21 +265,41 @@ class ForwardModel:
             raise InputError("moduli must be > 0 Pa")
         return full
 
-    def mesh(self):
-        if "mesh" not in self._cache:
+    def _mesh_key(self, params: Mapping[str, float] | None) -> tuple[float, ...]:
+        p = self.problem
+        if not p.follow_inclusion:
+            return ()
+        full = self.parameters(params)
+        c, w = full["C_x"], max(full["W_x"], 0.0)
+        return (round(c - w, 9), round(c + w, 9))
+
+    def _mesh_entry(self, params: Mapping[str, float] | None = None) -> dict[str, Any]:
+        """The cache entry (mesh and its shared solver caches) of a parameter set: one for
+        a fixed mesh, the last few for a mesh that follows the inclusion."""
+        key = self._mesh_key(params)
+        meshes = self._cache.setdefault("meshes", {})
+        if key not in meshes:
             from fem.mesh import box_mesh
 
             p = self.problem
             nx, ny, nz = p.mesh
             xb = [b for s in p.supports for b in (s.x_min, s.x_max)] + list(p.x_breaks)
             xs = _planes(nx, p.length, xb)
+            if key:
+                xs = _follow(xs, key, xb)
             zs = _planes(nz, p.thickness, p.z_breaks)
-            self._cache["mesh"] = box_mesh(p.length, p.width, p.thickness, len(xs) - 1, ny,
-                                           len(zs) - 1, x_breaks=xs, z_breaks=zs)
-        return self._cache["mesh"]
+            while len(meshes) >= 3:
+                meshes.pop(next(iter(meshes)))
+            meshes[key] = {"mesh": box_mesh(p.length, p.width, p.thickness, len(xs) - 1, ny,
+                                            len(zs) - 1, x_breaks=xs, z_breaks=zs)}
+        return meshes[key]
 
-    def _support_nodes(self, s: Support) -> np.ndarray:
-        pts = self.mesh().points
+    def mesh(self, params: Mapping[str, float] | None = None):
+        """The hex8 mesh (of the parameter set ``params`` when it follows the inclusion)."""
+        return self._mesh_entry(params)["mesh"]
+
+    def _support_nodes(self, s: Support, mesh=None) -> np.ndarray:
+        pts = (self.mesh() if mesh is None else mesh).points
         p = self.problem
         tol = 1e-6 * p.length
         m = (pts[:, 0] >= s.x_min - tol) & (pts[:, 0] <= s.x_max + tol)
@@ -257,9 +331,12 @@ class ForwardModel:
             if not isinstance(mat, NeoHookean):
                 raise InputError("viscoelasticity needs the neo_hookean material")
             mat = Viscoelastic(mat, prony=((params["visco_g"], params["visco_tau"]),))
-        model = Model(self.mesh(), mat, E=params["E_b"], linear_solver="auto")
-        # share the per-process caches (reference geometry, sparsity patterns, solver analysis)
-        shared = self._cache.setdefault("shared", {})
+        entry = self._mesh_entry(params)
+        mesh = entry["mesh"]
+        model = Model(mesh, mat, E=params["E_b"], linear_solver="auto")
+        # share the per-process caches (reference geometry, sparsity patterns, solver
+        # analysis) of this mesh
+        shared = entry.setdefault("shared", {})
         if "geo" in shared:
             model._geo = shared["geo"]
         else:
@@ -280,7 +357,7 @@ class ForwardModel:
         peak = float(np.max(np.abs(p.lift_mm))) or 1.0
         slip_hist = History(tuple(p.lift_times), tuple(np.asarray(p.lift_mm, float) / peak))
         for i, s in enumerate(p.supports):
-            nodes = self._support_nodes(s)
+            nodes = self._support_nodes(s, mesh)
             if s.kind == "clamp" and params["clamp_slip"] != 0:
                 # slides towards the centre in proportion to the lift (y, z held)
                 inward = 1.0 if 0.5 * (s.x_min + s.x_max) < 0.5 * p.length else -1.0
@@ -323,8 +400,7 @@ class ForwardModel:
         X = np.asarray(p.pins, float).reshape(-1, 3)
         t_frames = np.asarray(p.frame_times, float) + full["time_offset"]
         scale, offset = full["lift_scale"], full["lift_offset"]
-        lift_hist = np.asarray(p.lift_mm, float) * scale + offset
-        lift_at = np.interp(t_frames, p.lift_times, lift_hist)
+        lift_at = _lift_curve(p)(t_frames) * scale + offset
         # the model's lift BCs follow History(lift_times, lift_mm); reparametrise the
         # pseudo-time by the lift value itself for rate-independent solves.
         rate_dependent = full["visco_g"] > 0
@@ -392,16 +468,20 @@ class ForwardModel:
         from fem.model import History
 
         p = self.problem
+        curve = _lift_curve(p)
         real = np.asarray(p.lift_mm, float) * scale + offset
-        self._retime(model, lambda v: History(tuple(p.lift_times), tuple(real * v)))
         # substeps between frames so that no step moves the lift by more than 1/20 of its
         # range (large steps cost Newton cut-backs); results are read at the frames
         t_grid = [t_frames[0]]
         step = max(np.ptp(real), 1e-9) / 20.0
         for a, b in zip(t_frames[:-1], t_frames[1:]):
-            d = abs(np.interp(b, p.lift_times, real) - np.interp(a, p.lift_times, real))
+            d = abs(float(curve(b) - curve(a))) * abs(scale)
             n = max(1, int(np.ceil(d / step)))
             t_grid.extend(np.linspace(a, b, n + 1)[1:])
+        # the history through every solved instant, on the reported lift's curve
+        t_knots = np.union1d(p.lift_times, np.clip(t_grid, p.lift_times[0], p.lift_times[-1]))
+        real_k = curve(t_knots) * scale + offset
+        self._retime(model, lambda v: History(tuple(t_knots), tuple(real_k * v)))
         sol = model.solve_static(np.asarray(t_grid), keypoints=X,
                                  gravity_steps=p.gravity_steps, tol=p.tol)
         # pick the frames out of the solved times

@@ -77,6 +77,31 @@ class History:
         return np.interp(t, self.times, self.values)
 
 
+LIFT_SHAPES = ("smoothstep", "linear")
+
+
+def ramp_hold_lift(t: float | np.ndarray, amplitude: float, rest_before: float,
+                   ramp_up: float, hold: float, ramp_down: float,
+                   shape: str = "smoothstep") -> np.ndarray:
+    """A lift programme (mm) at times ``t`` (s): rest, ramp up to ``amplitude``, hold, ramp
+    back down, rest. Ramps are ``"smoothstep"`` (3a^2 - 2a^3: no velocity jump) or
+    ``"linear"``."""
+    if shape not in LIFT_SHAPES:
+        raise InputError(f"lift shape {shape!r}: use {' or '.join(LIFT_SHAPES)}")
+    t = np.asarray(t, float)
+    t1 = rest_before
+    t3 = t1 + ramp_up + hold
+
+    def ramp(a: np.ndarray) -> np.ndarray:
+        a = np.clip(a, 0.0, 1.0)
+        return a if shape == "linear" else a * a * (3 - 2 * a)
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up = ramp((t - t1) / ramp_up) if ramp_up > 0 else (t >= t1) * 1.0
+        down = ramp((t - t3) / ramp_down) if ramp_down > 0 else (t >= t3) * 1.0
+    return amplitude * np.where(t < t3, up, 1.0 - down)
+
+
 def _as_nodes(mesh: Mesh, where) -> tuple[str, np.ndarray]:
     if isinstance(where, str):
         return where, mesh.node_set(where)

@@ -200,7 +200,32 @@ class Load(_Strict):
             i = int(np.flatnonzero(d <= 0)[0])
             raise ValueError(f"times_s must be strictly increasing (index {i + 1}: "
                              f"{self.times_s[i + 1]} after {self.times_s[i]})")
+        prog = self.programme()
+        if prog is not None:
+            err = np.abs(prog(self.times_s) - np.asarray(self.lift_mm, float))
+            tol = 1e-4 + 1e-5 * abs(float(self.amplitude_mm))
+            if err.max() > tol:
+                i = int(np.argmax(err))
+                raise ValueError(
+                    f"the {self.shape} programme (amplitude_mm, rest_before_s, ramp_up_s, "
+                    f"hold_s, ramp_down_s) does not give lift_mm at times_s: "
+                    f"{float(prog(self.times_s[i])):.4g} mm against {self.lift_mm[i]} at "
+                    f"{self.times_s[i]} s; fix the description, or leave shape empty to use "
+                    "the table alone")
         return self
+
+    def programme(self):
+        """The lift programme as a function of time when the file describes it fully
+        (``shape`` smoothstep or linear, amplitude and phase durations), else None. Between
+        the table's times the model then follows the programme, not an interpolation."""
+        from fem.model import LIFT_SHAPES, ramp_hold_lift
+
+        vals = (self.amplitude_mm, self.rest_before_s, self.ramp_up_s, self.hold_s,
+                self.ramp_down_s)
+        if self.shape not in LIFT_SHAPES or any(v is None for v in vals):
+            return None
+        a, r0, up, hold, down = (float(v) for v in vals)
+        return lambda t: ramp_hold_lift(t, a, r0, up, hold, down, self.shape)
 
 
 class Video(_Strict):
@@ -599,13 +624,22 @@ class Experiment(_Strict):
         if len(m) != 3 or min(m) < 1:
             raise InputError(f"mesh must be three positive cell counts, got {mesh}")
         t = self.frame_times
+        t_hist, lift = t, np.asarray(self.load.lift_mm, float)
+        prog = self.load.programme()
+        if prog is not None:
+            # the programme sampled finely (the model interpolates between samples)
+            t_hist = np.union1d(t, np.linspace(t[0], t[-1], 20 * len(t) + 1))
+            lift = np.where(np.isin(t_hist, t), np.interp(t_hist, t, lift), prog(t_hist))
         return BeamProblem(
             length=s.length_mm, width=s.width_mm, thickness=s.thickness_mm, mesh=m,
-            supports=sup, lift_times=tuple(map(float, t)),
-            lift_mm=tuple(map(float, self.load.lift_mm)), frame_times=tuple(map(float, t)),
+            supports=sup, lift_times=tuple(map(float, t_hist)),
+            lift_mm=tuple(map(float, lift)), frame_times=tuple(map(float, t)),
             pins=tuple(tuple(map(float, p)) for p in self.pins_X),
             material=self.material.fem_name, inclusion=kind, force_from=lifted, defaults=d,
-            z_breaks=tuple(zb), levels=levels)
+            z_breaks=tuple(zb), levels=levels,
+            # unknown inclusion ends along x: the mesh follows them (see BeamProblem)
+            follow_inclusion=kind is not None and bool(
+                {"C_x", "W_x"} & {u.canonical for u in self.unknowns}))
 
     def space(self, constraints: list[str] | None = None):
         """:class:`inversion.Space` of the ``[[unknowns]]`` (names as written in the file)

@@ -527,17 +527,19 @@ def _export(exp: Any, exp_path: Path, traj: Path, inv_json: Path, diag_json: Pat
     except SoftscopeError as exc:
         raise ComputationError(f"the fitted model could not be solved for the outputs: "
                                f"{exc}") from None
-    m = model.mesh()
+    m = model.mesh(final)
+    mb = model.mesh(base)  # the same mesh unless it follows the inclusion's ends
+    if mb.n_nodes != m.n_nodes:
+        mb, pb = m, pf
     tris = m.boundary_triangles()
     used = np.unique(tris)
     remap = -np.ones(m.n_nodes, int)
     remap[used] = np.arange(used.size)
     F = pb["u"].shape[0]
     idx = np.unique(np.linspace(0, F - 1, min(F, 60)).round().astype(int))
-    X = m.points[used]
     np.savez_compressed(fdir / "surface.npz", faces=remap[tris], frame_index=idx,
-                        vertices_base=X[None] + pb["u"][idx][:, used],
-                        vertices_final=X[None] + pf["u"][idx][:, used])
+                        vertices_base=mb.points[used][None] + pb["u"][idx][:, used],
+                        vertices_final=m.points[used][None] + pf["u"][idx][:, used])
     peak = int(np.argmax(np.asarray(exp.load.lift_mm, float)))
     write_mesh(fdir / "mesh_final.vtu", m, displacement=pf["u"][peak])
     S = pf["pins"]

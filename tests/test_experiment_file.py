@@ -42,10 +42,12 @@ def test_written_file_gives_the_truths_fe_problem(written, name):
     np.testing.assert_allclose(exp.frame_times, scene.times)
     mine = exp.to_problem(mesh=(10, 2, 2), levels=8)
     ref = problem_from_scene(scene, mesh=(10, 2, 2), levels=8)
-    # the file holds the reported lift at the frames, exactly what a rate-independent model
-    # needs; data_synth's truth samples the analytic history on its own grid
-    np.testing.assert_allclose(mine.lift_mm, scene.load.lift_mm(scene.times), atol=1e-12)
-    np.testing.assert_allclose(mine.lift_times, scene.times)
+    # the file holds the reported lift at the frames and describes its programme: the
+    # model's history is the programme, sampled finely through every frame time (between
+    # frames a chord would be a lift error, e.g. for a camera time offset)
+    assert np.all(np.isin(scene.times, mine.lift_times)) and len(mine.lift_times) > 10 * len(
+        scene.times)
+    np.testing.assert_allclose(mine.lift_mm, scene.load.lift_mm(mine.lift_times), atol=1e-9)
     for k in ("C_x", "W_x", "C_z", "W_z"):
         assert mine.defaults.get(k) == ref.defaults.get(k), k
     same = dataclasses.replace(mine, lift_times=ref.lift_times, lift_mm=ref.lift_mm,
@@ -56,6 +58,24 @@ def test_written_file_gives_the_truths_fe_problem(written, name):
     for n, (lo, hi, scale) in scene.unknowns.items():
         r = sp[n]
         assert (r.low, r.high, r.log) == (lo, hi, scale == "log") and r.unit == "Pa"
+
+
+def test_a_load_programme_that_contradicts_the_table_is_refused(written):
+    doc = _doc(written, "experiment-beam")
+    doc["load"]["ramp_up_s"] = doc["load"]["ramp_up_s"] * 1.1
+    _fails(doc, "load", "programme", "does not give lift_mm")
+    doc = _doc(written, "experiment-beam")
+    doc["load"]["shape"] = ""          # the table alone: accepted, interpolated
+    exp = parse_experiment(doc, "exp.toml")
+    assert exp.load.programme() is None
+    np.testing.assert_allclose(exp.to_problem(mesh=(10, 2, 2)).lift_times, exp.frame_times)
+
+
+def test_unknown_membrane_ends_make_the_mesh_follow_them(written):
+    doc = _doc(written, "experiment-beam")
+    assert not parse_experiment(doc, "exp.toml").to_problem(mesh=(10, 2, 2)).follow_inclusion
+    doc["unknowns"].append({"name": "W_x", "unit": "mm", "low": 5.0, "high": 40.0})
+    assert parse_experiment(doc, "exp.toml").to_problem(mesh=(10, 2, 2)).follow_inclusion
 
 
 def _doc(written, name="paper-beam"):

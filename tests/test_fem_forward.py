@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 from pathlib import Path
@@ -69,3 +70,42 @@ def test_bad_parameters_are_named():
     with pytest.raises(InputError, match="lift history"):
         BeamProblem(50, 25, 3, (4, 2, 2), (Support("clamp", 0, 0, "end"),), (0.0,), (0.0,),
                     (1.0,), ((1.0, 1.0, 3.0),))
+
+
+def test_planes_follow_the_inclusion_ends():
+    from fem.forward import _follow, _planes
+
+    xs = _planes(20, 100.0, (10.0, 90.0))
+    got = _follow(xs, (31.4, 68.6), (10.0, 90.0))
+    assert len(got) == len(xs)                        # a plane moved, none inserted
+    assert np.isclose(got, 31.4).any() and np.isclose(got, 68.6).any()
+    assert np.isclose(got, 10.0).any() and np.isclose(got, 90.0).any()
+    assert np.all(np.diff(got) > 0.4 * 5.0)           # no sliver cell
+    # an end next to a fixed plane: that plane stays and one is inserted beside it
+    near = _follow(xs, (10.5,), (10.0, 90.0))
+    assert np.isclose(near, 10.0).any() and np.isclose(near, 10.5).any()
+
+
+def test_a_mesh_that_follows_the_inclusion():
+    base = _experiment_problem(levels=8)
+    fixed = ForwardModel(base)
+    follow = ForwardModel(dataclasses.replace(base, follow_inclusion=True))
+    # ends on planes of the fixed mesh already: the same mesh, the same pins
+    on = {"C_x": 50.0, "W_x": 20.0}
+    assert follow.mesh(on).n_nodes == fixed.mesh().n_nodes
+    np.testing.assert_allclose(follow.predict(on)["pins"], fixed.predict(on)["pins"],
+                               atol=1e-9)
+    # ends inside cells: planes move onto them and no cell is partly covered along x
+    inside = {"C_x": 51.0, "W_x": 17.6}
+    xs = np.unique(follow.mesh(inside).points[:, 0])
+    assert np.isclose(xs, 33.4).any() and np.isclose(xs, 68.6).any()
+    shifted = fixed.mesh().points[:, 0]
+    assert not np.isclose(np.unique(shifted), 33.4).any()
+    # the pins move continuously with the ends (no jump as a plane follows them)
+    a = follow.predict(inside)["pins"]
+    b = follow.predict({"C_x": 51.0, "W_x": 17.62})["pins"]
+    c = follow.predict({"C_x": 51.0, "W_x": 17.64})["pins"]
+    d1, d2 = np.abs(b - a).max(), np.abs(c - b).max()
+    assert 0 < d1 < 0.05 and abs(d2 - d1) < 0.3 * d1, (d1, d2)
+    with pytest.raises(InputError, match="follow_inclusion needs an inclusion"):
+        dataclasses.replace(base, inclusion=None, follow_inclusion=True)

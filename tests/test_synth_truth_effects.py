@@ -57,7 +57,24 @@ def test_camera_time_offset_leaves_the_truth_and_moves_the_right_view(base):
     scene = scene_from_name("experiment-beam", dict(LIGHT),
                             effects={"camera_time_offset": 0.05})
     truth = truth_mod.simulate(scene)
-    assert np.array_equal(np.asarray(truth.pins, float), base)
+    # the left camera's frames are the same solve (up to the lift levels' spline, which now
+    # also spans the late instants)
+    assert np.abs(np.asarray(truth.pins, float) - base).max() < 2e-3
     sr = StereoRenderer(scene, truth)
     moved = max(np.abs(sr.state(f, 1)[1] - truth.pins[f]).max() for f in range(len(base)))
     assert moved > 0.5      # 50 ms of a lift rising at up to 45 mm/s
+    # the late view is the truth solved at t + dt (the forward model's own time offset on
+    # the same mesh), not a chord between frames: at 5 fps a chord is >= 0.05 mm off
+    fm = truth_mod.ForwardModel(truth_mod.problem_from_scene(scene))
+    want = fm.predict({"time_offset": 0.05})["pins"]
+    late = np.stack([sr.state(f, 1)[1] for f in range(len(base))])
+    assert np.abs(late - want).max() < 1e-3, np.abs(late - want).max()
+    chord = np.stack([_lerp(truth, truth.times[f] + 0.05) for f in range(len(base))])
+    assert np.abs(chord - want).max() > 0.05
+    assert truth.exact is not None and len(truth.exact.times) == len(base)
+
+
+def _lerp(truth, t):
+    times = np.asarray(truth.times)
+    return np.stack([np.interp(t, times, truth.pins[:, p, a]) for p in
+                     range(truth.pins.shape[1]) for a in range(3)]).reshape(-1, 3)
