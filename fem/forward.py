@@ -413,6 +413,10 @@ class ForwardModel:
                 out["u"] = sol.u
             return out
         levels = np.unique(lift_at)
+        # lifts equal up to rounding (loading and unloading through the same value) are one
+        # level: near-duplicate knots would make the spline in the lift oscillate
+        tol = 1e-9 * max(float(np.ptp(levels)) if len(levels) else 0.0, 1.0)
+        levels = levels[np.concatenate([[True], np.diff(levels) > tol])]
         if p.levels and len(levels) > p.levels:
             # Chebyshev-Lobatto spacing: dense near the ends, where the response bends most
             lo, hi = min(lift_at.min(), 0.0), lift_at.max()
@@ -427,9 +431,28 @@ class ForwardModel:
         pins = _interp_levels(lv, pins_lv, lift_at)
         force = None if force_lv is None else _interp_levels(lv, force_lv[:, None], lift_at)[:, 0]
         out = self._pack(pins, force)
+        # the solved levels: pins at any other lift (another instant) by the same spline
+        out["lift_levels"] = np.asarray(lv, float)
+        out["pins_levels"] = pins_lv
         if full_field:
             out["u"] = _interp_levels(lv, sol.u[load], lift_at)
         return out
+
+    def lift_at(self, params: Mapping[str, float] | None, times: np.ndarray) -> np.ndarray:
+        """The real lift (mm) at ``times`` (s) for these parameters (scale and offset of
+        the actuator error, the camera time offset)."""
+        full = self.parameters(params)
+        t = np.asarray(times, float) + full["time_offset"]
+        return _lift_curve(self.problem)(t) * full["lift_scale"] + full["lift_offset"]
+
+    @staticmethod
+    def pins_at_lift(out: Mapping[str, np.ndarray], lift: np.ndarray) -> np.ndarray | None:
+        """Pins (T, P, 3) at the lifts ``lift`` (T,) from a rate-independent prediction
+        ``out`` (its solved levels); None for a rate-dependent one."""
+        if "pins_levels" not in out:
+            return None
+        return _interp_levels(np.asarray(out["lift_levels"]), np.asarray(out["pins_levels"]),
+                              np.asarray(lift, float))
 
     def _pack(self, pins, force):
         out = {"pins": pins}

@@ -71,6 +71,17 @@ def test_lossless_video_end_to_end(dataset, tmp_path):
     assert "clamps" in s["frame_defined_by"] and s["gross_errors"] == 0
     z = np.load(tmp_path / "trajectories.npz")
     assert z["cov"].shape == (F, P, 3, 3) and z["registration_params"].shape == (6,)
+    # the 2D covariances that weighted the triangulation are saved, so that a model of the
+    # tracker (diagnose's camera delay) triangulates as it did: they reproduce its points
+    from tracking.pipeline import load_cameras
+    from tracking.triangulate import triangulate
+
+    assert z["cov_uv"].shape == (2, F, P, 2, 2)
+    cams = load_cameras(ds / "calib.json")
+    again = triangulate(cams, z["uv"].reshape(2, -1, 2), z["cov_uv"].reshape(2, -1, 2, 2))
+    ok = np.isfinite(z["Y_camera_frame"][..., 0])
+    np.testing.assert_allclose(again.X.reshape(F, P, 3)[ok], z["Y_camera_frame"][ok],
+                               atol=1e-6)
     # every pin-frame carries its own pin's ID in both views (no swap anywhere)
     for c, name in enumerate(("left", "right")):
         proj = np.asarray(truth["pins_px"][name])

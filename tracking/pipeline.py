@@ -45,6 +45,8 @@ class TrackResult:
     match : the stereo correspondence decision.
     quality : {"left": (F,) records, "right": (F,) records}.
     messages : warnings worth telling the user (lost pins with --allow-lost, ...).
+    cov_uv : (2, F, P, 2, 2) the 2D centres' covariances, px^2, that weighted the
+        triangulation (a model of the tracker, e.g. for a camera delay, weights the same).
     """
 
     times: np.ndarray
@@ -60,6 +62,7 @@ class TrackResult:
     quality: dict[str, np.ndarray]
     messages: list[str] = field(default_factory=list)
     sources: dict[str, str] = field(default_factory=dict)
+    cov_uv: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -123,7 +126,8 @@ class TrackResult:
             registration_params=self.registration.params,
             frame_defined_by=np.array(self.registration.defined_by),
             quality_left=self.quality["left"], quality_right=self.quality["right"],
-            summary=np.array(json.dumps(self.summary(), default=float)))
+            summary=np.array(json.dumps(self.summary(), default=float)),
+            **({} if self.cov_uv is None else {"cov_uv": self.cov_uv}))
         return path
 
     def write(self, out_dir: str | Path) -> dict[str, Path]:
@@ -206,7 +210,8 @@ def track_stereo(left_frames: Iterable[np.ndarray], right_frames: Iterable[np.nd
     return TrackResult(np.asarray(times, float)[:F], info.pin_names, X, cov,
                        tri.residual_px[:, col], flags, uv, Y, reg, match,
                        {"left": left.quality[:F], "right": right.quality[:F]}, messages,
-                       {"left": names[0], "right": names[1]})
+                       {"left": names[0], "right": names[1]},
+                       cov_uv=np.stack([left.cov[:F, col], right.cov[:F, col]]))
 
 
 def _track_both(left_frames, right_frames, P: int, n_frames, detector, tracker, names,

@@ -21,7 +21,8 @@ the tracking pipeline reports (:class:`PipelineModel`):
   (the width contracts as the beam stretches) does not read as a misfit;
 * the candidates that live in the observation rather than in the FE model: pins offset
   from the surface along its normal (``pin_height``) and the right camera running late
-  (``camera_dt``: ``triangulate(left(X(t)), right(X(t + dt)))`` with the calibration's
+  (``camera_dt``: ``triangulate(left(X(t)), right(X(t + dt)))``, the tracker's
+  triangulation with the calibration's
   cameras, mapped into the specimen frame by the tracker's registration from
   ``trajectories.npz``; without ``--calib`` that candidate is skipped with a note).
 
@@ -90,19 +91,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 # --------------------------------------------------------------------------- the model
-def _midpoint(cams, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarray:
-    """Midpoint triangulation of pixel pairs (N, 2) through two cameras."""
-    o1, d1 = cams[0].rays(uv_l)
-    o2, d2 = cams[1].rays(uv_r)
-    w = o1 - o2
-    a, b, c = np.sum(d1 * d1, -1), np.sum(d1 * d2, -1), np.sum(d2 * d2, -1)
-    d, e = np.sum(d1 * w, -1), np.sum(d2 * w, -1)
-    den = a * c - b * b
-    s = (b * e - c * d) / den
-    t = (a * e - b * d) / den
-    return 0.5 * ((o1 + s[:, None] * d1) + (o2 + t[:, None] * d2))
-
-
 class PipelineModel:
     """``params -> {"pins": (F, P, 3) as the tracker reports them, "force": (F,)}``.
 
@@ -116,7 +104,7 @@ class PipelineModel:
 
     def __init__(self, problem, fine_problems=(), corrections=None, cameras=None,
                  actuator_x: float | None = None, normal_step_mm: float = 0.5,
-                 pin_height0: float = 0.0):
+                 pin_height0: float = 0.0, cov_uv: np.ndarray | None = None):
         import dataclasses
 
         from fem.forward import ForwardModel
@@ -134,6 +122,7 @@ class PipelineModel:
         self.fine = [ForwardModel(f) for f in fine_problems]
         self.corrections = {k: np.asarray(v, float) for k, v in (corrections or {}).items()}
         self.cameras = cameras
+        self.cov_uv = None if cov_uv is None else np.asarray(cov_uv, float)
         self.actuator_x = actuator_x
         self.pin_height0 = float(pin_height0)
         self._memo: dict[tuple, dict] = {}
@@ -172,6 +161,24 @@ class PipelineModel:
             cache[key] = ForwardModel(dataclasses.replace(p, z_breaks=zb))
         return cache[key]
 
+    def _observed(self, allp: np.ndarray, corrections: dict, obs: dict) -> np.ndarray:
+        """The pins as observed (F, P, 3) from the FE pins and their normal stencil
+        ``allp`` (F, 5P, 3): discretisation corrections and pin heads added."""
+        P = len(self.X)
+        S = allp[:, :P]
+        for k, c in corrections.items():
+            S = S + obs.get(k, 1.0) * c
+        # the declared head height ([pins] height_mm) plus the candidate's own offset
+        h = self.pin_height0 + obs.get("pin_height", 0.0)
+        if h:
+            tx = allp[:, P:2 * P] - allp[:, 2 * P:3 * P]
+            ty = allp[:, 3 * P:4 * P] - allp[:, 4 * P:5 * P]
+            n = np.cross(tx, ty)
+            n /= np.linalg.norm(n, axis=-1, keepdims=True)
+            n *= np.sign(n[..., 2:3])  # top-face pins: the outward normal points up
+            S = S + h * n
+        return S
+
     @staticmethod
     def fe_key(params) -> tuple:
         return tuple(sorted((k, float(v)) for k, v in params.items()
@@ -202,34 +209,39 @@ class PipelineModel:
             return {"pins": self._following(k, self.fine[k], params)(params)["pins"]}
         out = self._fe(params)
         P = len(self.X)
-        allp = out["pins"]
-        S = allp[:, :P]
         if mesh is not None:
-            return {"pins": S}
-        for k, c in self.corrections.items():
-            S = S + obs.get(k, 1.0) * c
-        # the declared head height ([pins] height_mm) plus the candidate's own offset
-        h = self.pin_height0 + obs.get("pin_height", 0.0)
-        if h:
-            tx = allp[:, P:2 * P] - allp[:, 2 * P:3 * P]
-            ty = allp[:, 3 * P:4 * P] - allp[:, 4 * P:5 * P]
-            n = np.cross(tx, ty)
-            n /= np.linalg.norm(n, axis=-1, keepdims=True)
-            n *= np.sign(n[..., 2:3])  # top-face pins: the outward normal points up
-            S = S + h * n
+            return {"pins": out["pins"][:, :P]}
+        t = np.asarray(self.problem.frame_times, float)
+        S = self._observed(out["pins"], self.corrections, obs)
         dt = obs.get("camera_dt", 0.0)
         if dt:
             if self.cameras is None:
                 raise ComputationError("camera_dt needs the cameras (--calib)")
             from scipy.interpolate import CubicSpline
 
-            t = np.asarray(self.problem.frame_times, float)
-            cs = CubicSpline(t, S, axis=0)
-            Sr = cs(np.clip(t + dt, t[0], t[-1]))
+            late = np.clip(t + dt, t[0], t[-1])
+            # the right camera's instants: the FE state at the lift there (the solved
+            # levels' spline in the lift, as for the frames themselves); a spline in time
+            # through the frames misses the lift programme's kinks by ~0.04 mm at 10 fps
+            fe = {k: v for k, v in params.items() if not k.startswith("_")}
+            allp = self.coarse.pins_at_lift(out, self.coarse.lift_at(fe, late))
+            corr = {k: CubicSpline(t, c, axis=0)(late) for k, c in self.corrections.items()}
+            Sr = (self._observed(allp, corr, obs) if allp is not None
+                  else CubicSpline(t, S, axis=0)(late))
             flat_l, flat_r = S.reshape(-1, 3), Sr.reshape(-1, 3)
             uv_l = self.cameras[0].project(flat_l)
             uv_r = self.cameras[1].project(flat_r)
-            S = _midpoint(self.cameras, uv_l, uv_r).reshape(S.shape)
+            # the tracker's own triangulation (reprojection error, equal pixel weights):
+            # rays that do not meet (one view late) meet the midpoint elsewhere
+            from tracking.triangulate import triangulate
+
+            # with the tracker's own 2D weights when it saved them: for rays that do not
+            # meet, the weighting decides where the point lands (equal weights miss the
+            # tracker's points by ~2 sigma in motion at 10 ms)
+            cov = None
+            if self.cov_uv is not None and self.cov_uv.shape[1:3] == S.shape[:2]:
+                cov = self.cov_uv.reshape(2, -1, 2, 2)
+            S = triangulate(self.cameras, np.stack([uv_l, uv_r]), cov).X.reshape(S.shape)
         if self.actuator_x is not None:
             S = _roll_to_actuator(S, self.X, self.actuator_x)
         rv = np.array([obs.get(k, 0.0) for k in REGISTRATION])
@@ -449,10 +461,19 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     from softscope.commands.invert import frame_rule
 
     rule, _ = frame_rule(obs_path)
+    cov_uv = None
+    if cameras is not None:
+        with np.load(obs_path.with_suffix(".npz"), allow_pickle=False) as d:
+            if "cov_uv" in d.files:
+                cov_uv = np.asarray(d["cov_uv"], float)
+            else:
+                notes.append("camera_time_offset: the trajectories carry no 2D covariances "
+                             "(tracked before they were saved): the delayed views are "
+                             "triangulated with equal weights, not the tracker's")
     model = PipelineModel(problem, fine_problems, None, cameras,
                           actuator_x=0.5 * (act.x_min + act.x_max)
                           if rule == "actuator-roll" else None,
-                          pin_height0=float(exp.pins.height_mm or 0.0))
+                          pin_height0=float(exp.pins.height_mm or 0.0), cov_uv=cov_uv)
     # the factors are observation parameters: no FE solve of their own
     obs_params = tuple(OBSERVATION_PARAMETERS) + tuple(n for n in scale_names
                                                        if n not in OBSERVATION_PARAMETERS)
@@ -496,8 +517,12 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         fit0 = dict(base_fit) | {n: 0.0 for n in REGISTRATION}
         model_sigma = None
         if correction:
+            # at most 2: with refinement ratio 2 and convergence of order p >= 1 the
+            # converged answer lies at most 1 / (2^p - 1) <= 1 correction beyond the
+            # refined mesh (Richardson); a factor fitted higher is absorbing something
+            # else (the membrane raised off the bottom reads as an x correction of 3)
             for n in scale_names:
-                extra.append(Real(n, 0.0, 3.0))
+                extra.append(Real(n, 0.0, 2.0))
                 fit0[n] = 1.0
             base_corrections = dict(correction)
 
