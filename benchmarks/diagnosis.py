@@ -56,7 +56,13 @@ MAGNITUDE = {
 
 #: cheap but honest settings: fewer frames and calibration views, the inversion on its
 #: default mesh, the truth on a finer one
-SCENE_SET = {"fps": 10.0, "board.n_views": 10}
+#: the truth on 400 x 10 x 4: the FE solution converges at first order along x here (clamp
+#: edges, the membrane's ends): the scene's 100 x 10 x 4 is 0.075 mm rms from it, 200 x 10 x
+#: 4 0.026 mm, against 0.02 mm of tracking noise. On the coarser truth every row's E_a/E_b
+#: came out 4-6 % high, controls included (the inversion's corrected model aims at the
+#: converged answer, which that truth is not); on 400 x 10 x 4 the control's is +1.2 %
+TRUTH_MESH = (400, 10, 4)
+SCENE_SET = {"fps": 10.0, "board.n_views": 10, "truth_mesh": list(TRUTH_MESH)}
 
 
 def render(out: Path, effects: dict[str, float], seed: int, *, calibration: bool,
