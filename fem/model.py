@@ -678,7 +678,9 @@ class Model:
         """
         hist = []
         cuts = 0
-        s_cur = min(0.0, targets[0])
+        # the march starts at the rest state (pseudo-time 0); a first target below 0 (a lift
+        # that starts below its rest position) is marched down to like any other step
+        s_cur = min(0.0, targets[0]) if dyn is not None else 0.0
         lin = None  # (r_int, K data, Ke) at the last converged state
         path: list[tuple[float, np.ndarray, np.ndarray | None]] = []  # converged (s, u, p)
         self._keep_Ke = True
@@ -689,18 +691,20 @@ class Model:
         min_frac = 0.5 ** max_cutbacks
         for s_target in targets:
             span = s_target - s_cur
-            if span <= 1e-14 * max(1.0, abs(s_target)):
+            if abs(span) <= 1e-14 * max(1.0, abs(s_target)):
                 # a recorded step at the current time (e.g. t = 0): solve it in place
                 u, r, its, state, lin = self._newton(u, state, pat, loads(s_target),
                                                      gravity_stage, fbody, u_rest, tol,
                                                      max_iter, 0.0, None, None)
                 hist.append((s_target, u.copy(), r, its))
                 continue
+            sign = 1.0 if span > 0 else -1.0
+            span = abs(span)
             ds = span
             its_step = 0
-            while s_cur < s_target - 1e-14 * max(1.0, abs(s_target)):
-                ds = min(ds, s_target - s_cur)
-                s_new = s_cur + ds
+            while sign * (s_target - s_cur) > 1e-14 * max(1.0, abs(s_target)):
+                ds = min(ds, sign * (s_target - s_cur))
+                s_new = s_cur + sign * ds
                 guess = None
                 # element matrices are kept only while the tangent predictor needs them
                 self._keep_Ke = self._use_predictor == "tangent" or len(path) < 2

@@ -109,3 +109,21 @@ def test_a_mesh_that_follows_the_inclusion():
     assert 0 < d1 < 0.05 and abs(d2 - d1) < 0.3 * d1, (d1, d2)
     with pytest.raises(InputError, match="follow_inclusion needs an inclusion"):
         dataclasses.replace(base, inclusion=None, follow_inclusion=True)
+
+
+def test_a_lift_that_starts_below_rest_is_marched_to():
+    # an actuator offset puts the first lift level below 0: the solve steps down to it from
+    # the rest state. It used to jump there with no predictor, and on the experiment beam's
+    # 100 x 6 x 2 mesh 0.03 mm below rest inverted elements beside the pusher.
+    from data_synth.scenes import scene_from_name
+    from data_synth.truth import problem_from_scene
+
+    scene = scene_from_name("experiment-beam", {"fps": 5.0})
+    fm = ForwardModel(dataclasses.replace(problem_from_scene(scene, mesh=(100, 6, 2)),
+                                          levels=8))
+    p = {"E_b": 3.98e5, "E_a": 1.273e8}
+    base = fm.predict(p)["pins"]
+    low = fm.predict(dict(p, lift_offset=-0.03))["pins"]
+    mid = int(np.argmin(np.abs(np.asarray(fm.problem.pins)[:, 0] - 50.0)))
+    assert abs(low[0, mid, 2] - (base[0, mid, 2] - 0.03)) < 0.005
+    assert abs(low[-1, mid, 2] - (base[-1, mid, 2] - 0.03)) < 0.01
