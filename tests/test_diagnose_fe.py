@@ -89,8 +89,13 @@ def test_gravity_is_named_with_its_magnitude_and_the_moduli_improve(cases):
     truth = json.loads((cases["gravity"][1] / "truth.json").read_text())["params"]
     assert d["verdict"] in ("explained", "partly explained"), d["summary"]
     assert d["found"][0]["effect"] == "gravity", d["summary"]
-    assert d["ranking"][0]["effect"] == "gravity" or d["ranking"][0].get(
-        "refit_accepted") is False, d["summary"]
+    top = d["ranking"][0]
+    if top["effect"] != "gravity":
+        # a candidate that scores as high (an actuator offset sinks the rest state too) is
+        # refitted as well; it must have failed, or explained less than gravity did
+        g = next(r for r in d["ranking"] if r["effect"] == "gravity")
+        assert top.get("refit_accepted") is False or (
+            top["refit_delta_chi2"] < g["refit_delta_chi2"]), d["summary"]
     assert abs(d["found"][0]["values"]["density"] / truth["density"] - 1) < 0.2, d["summary"]
     # the fit at the noise level (chi2/dof in units of the effective sigma) and far better
     assert d["chi2_after"] / d["dof_after"] < 1.5 < d["chi2_before"] / d["dof_before"]
