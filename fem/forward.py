@@ -390,7 +390,9 @@ class ForwardModel:
                 full_field: bool = False) -> dict[str, np.ndarray]:
         """Predictions for the parameters (problem defaults for the rest).
 
-        ``full_field`` adds ``"u"`` (T, N, 3), the nodal displacements of :meth:`mesh`."""
+        ``full_field`` adds ``"u"`` (T, N, 3), the nodal displacements of :meth:`mesh`.
+        A rate-independent solve also returns its solved levels, ``"lift_levels"`` (L,) mm
+        and ``"pins_levels"`` (L, P, 3), for :meth:`pins_at_lift`."""
         if self._pid != os.getpid():
             self._cache = {}
             self._pid = os.getpid()

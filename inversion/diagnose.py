@@ -345,6 +345,30 @@ def _lsq_step(J: np.ndarray, r: np.ndarray, rcond: float = 1e-3) -> np.ndarray:
     return np.linalg.lstsq(J / n, -r, rcond=rcond)[0] / n
 
 
+def _fd_points(co: _Coords, x: np.ndarray, params: Mapping[str, float],
+               idx: Sequence[int]) -> tuple[list[dict], np.ndarray]:
+    """The forward-difference points of the columns ``idx`` at ``x`` (and the steps)."""
+    h = co.fd_steps(x)
+    pts = []
+    for k in idx:
+        xk = x.copy()
+        xk[k] += h[k]
+        pts.append(co.to_params(xk, params))
+    return pts, h
+
+
+def _fd_columns(ev: _Evaluator, co: _Coords, params: Mapping[str, float], r: np.ndarray,
+                J: np.ndarray, scale: np.ndarray, idx: Sequence[int],
+                x: np.ndarray | None = None) -> None:
+    """Recompute the Jacobian columns ``idx`` of ``J`` in place by forward differences
+    about ``params`` (search coordinates ``x``; scaled residuals ``r`` there); a failed
+    point leaves its column."""
+    pts, h = _fd_points(co, co.to_x(params) if x is None else x, params, idx)
+    for k, rk in zip(idx, ev.batch(pts)):
+        if rk is not None:
+            J[:, k] = (rk * scale - r) / h[k]
+
+
 def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: np.ndarray,
                   J: np.ndarray, scale: np.ndarray, max_iter: int, start_step=None,
                   say: Callable[[str], None] = lambda m: None, cheap: Sequence[str] = (),
@@ -369,15 +393,6 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
     fails = 0
     moved = False
 
-    def fd_points(x1, p1, idx):
-        h = co.fd_steps(x1)
-        pts = []
-        for k in idx:
-            xk = x1.copy()
-            xk[k] += h[k]
-            pts.append(co.to_params(xk, p1))
-        return pts, h
-
     while it < max_iter:
         it += 1
         if it == 1 and start_step is not None:
@@ -394,7 +409,7 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
         pts = [p for _, p in trial]
         cheap_pts = []
         for x1, p1 in trial:
-            cp, h = fd_points(x1, p1, ci)
+            cp, h = _fd_points(co, x1, p1, ci)
             cheap_pts.append((cp, h))
             pts += cp
         res = ev.batch(pts)
@@ -446,11 +461,7 @@ def _gauss_newton(ev: _Evaluator, co: _Coords, current: Mapping[str, float], r: 
         if gain < 1e-3 * chi2 + 0.05:
             break
     if ei and moved and exact_end:  # (not moved: the Jacobian given is the one here)
-        pts, h = fd_points(x, params, ei)
-        res = ev.batch(pts)
-        for m_, k in enumerate(ei):
-            if res[m_] is not None:
-                J[:, k] = (res[m_] * scale - r) / h[k]
+        _fd_columns(ev, co, params, r, J, scale, ei, x)
     return params, r, J, chi2, it
 
 
@@ -786,17 +797,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
             r1 = ev.batch([current])[0]
             if r1 is not None:
                 r1 = r1 * scale
-                x = co.to_x(current)
-                h = co.fd_steps(x)
-                ci = [k for k, n in enumerate(current_names) if n in cheap]
-                pts = []
-                for k in ci:
-                    xk = x.copy()
-                    xk[k] += h[k]
-                    pts.append(co.to_params(xk, current))
-                for k, rk in zip(ci, ev.batch(pts)):
-                    if rk is not None:
-                        J_cur[:, k] = (rk * scale - r1) / h[k]
+                _fd_columns(ev, co, current, r1, J_cur, scale,
+                            [k for k, n in enumerate(current_names) if n in cheap])
                 current, r_cur, J_cur, c1, _ = _gauss_newton(ev, co, current, r1, J_cur,
                                                              scale, 2, say=say, cheap=cheap,
                                                              exact_end=False)
@@ -809,17 +811,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         if stale_jacobian:
             # another round: the FE columns exact again (the polish left Broyden's)
             co = _Coords(space, current_names, cands)
-            x = co.to_x(current)
-            h = co.fd_steps(x)
-            ei = [k for k, n in enumerate(current_names) if n not in cheap]
-            pts = []
-            for k in ei:
-                xk = x.copy()
-                xk[k] += h[k]
-                pts.append(co.to_params(xk, current))
-            for k, rk in zip(ei, ev.batch(pts)):
-                if rk is not None:
-                    J_cur[:, k] = (rk * scale - r_cur) / h[k]
+            _fd_columns(ev, co, current, r_cur, J_cur, scale,
+                        [k for k, n in enumerate(current_names) if n not in cheap])
     R_after = split_pins(r_cur)
     without = None
     if not found:
