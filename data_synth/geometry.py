@@ -223,7 +223,9 @@ class Discs:
     ----------
     centers : (P, 3) mm, world frame; normals : (P, 3) unit, facing outward;
     radius_mm : disc radius; albedo : reflectance;
-    depth_bias_mm : the discs win the depth test against surfaces this close behind them.
+    depth_bias_mm : the discs win the depth test against surfaces this close behind them,
+        measured along the disc's normal (a decal's own surface rising this far above
+        its plane does not hide it, from any view angle).
     painted : draw as paint on the surface (see above); material : (P, 3) reference
         coordinates of the pins (required when painted).
     sphere : draw each pin as a shaded sphere of ``radius_mm`` centred at ``centers``

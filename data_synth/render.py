@@ -314,7 +314,9 @@ def _raster_discs(xs, ys, i0, j0, img, zbuf, C, Nn, radius, vals, bias,
                 cov = _coverage(radius, rho, rj, ri)
                 if cov <= 0.0:
                     continue
-                if z - bias >= zbuf[I, J]:
+                # the bias is along the disc's normal: in depth it grows as the view
+                # grazes the disc (nc / z = n . (px, py, 1))
+                if z - bias * z / max(abs(nc), 0.05 * z) >= zbuf[I, J]:
                     continue
                 img[I, J] = cov * vals[p] + (1.0 - cov) * img[I, J]
 
@@ -738,8 +740,10 @@ class Renderer:
             dx = c.xs[Ii[idx] + I0, Jj[idx] + J0].astype(float)
             dy = c.ys[Ii[idx] + I0, Jj[idx] + J0].astype(float)
             nc = np.einsum("ij,ij->i", Nn[idx], Cc[idx])
-            zr = nc / (Nn[idx, 0] * dx + Nn[idx, 1] * dy + Nn[idx, 2])
-            vis[idx] = zr - d.depth_bias_mm < zbuf[Ii[idx], Jj[idx]]
+            den = np.abs(Nn[idx, 0] * dx + Nn[idx, 1] * dy + Nn[idx, 2])
+            zr = np.abs(nc) / np.maximum(den, 1e-12)
+            zb = float(d.depth_bias_mm) / np.maximum(den, 0.05)   # along the normal
+            vis[idx] = zr - zb < zbuf[Ii[idx], Jj[idx]]
             vis_all.append(vis)
         return vis_all
 

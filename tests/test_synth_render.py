@@ -243,3 +243,41 @@ def test_painted_pins_are_dots_on_the_surface(frame):
     assert err.max() < (0.05 if frame == 0 else 0.15), err.max()
     with pytest.raises(Exception, match="pins.style"):
         scene_from_name("experiment-beam", {"pins.style": "sticker"})
+
+
+def test_a_decal_is_not_hidden_by_the_surface_it_lies_on():
+    """At full lift the FE truth bends the experiment beam hard beside the membrane's ends:
+    a flat decal tangent at a pin there has its rim below the drawn surface, and the
+    cameras see it at a grazing angle. Its depth bias is along its normal and covers the
+    surface's own sag (:func:`data_synth.rig.decal_sag_mm`), so the blob centre stays the
+    projected pin (measured 0.043 px at most). With a bias of 0.03 mm the surface hides
+    part of some rims and moves their centres (0.07-0.1 px, measured); the fixed 0.1 mm
+    depth bias of before moved pin images by 0.1-0.3 px at fps 15 and biased the
+    inversion's membrane."""
+    from data_synth.dataset import simulate_truth
+    from data_synth.rig import decal_sag_mm
+
+    scene = scene_from_name("experiment-beam", {"fps": 5})
+    truth = simulate_truth(scene)
+    sr = StereoRenderer(scene, truth, seed=0, settings=RenderSettings(noise=False))
+    f = int(np.argmax(truth.lift_mm))
+    sag = [decal_sag_mm(truth.points[k], truth.triangles, truth.pins[k], truth.pin_normals[k],
+                        scene.pins.radius_mm) for k in (0, f)]
+    assert sag[0] < 1e-6 and sag[1] > 0.02, sag
+    worst = {}
+    for bias in (None, 0.03):
+        e_all = []
+        for cam_i in (0, 1):
+            cam = sr.cameras[cam_i]
+            pts, pins, nrm, lift = sr.state(f, cam_i)
+            w = sr.renderer.render_float(cam_i, frame_meshes(
+                scene, pts, sr.triangles, truth.X_ref, pins, nrm, lift, oriented=True,
+                rig="moving", pin_depth_bias_mm=bias))
+            wo = sr.renderer.render_float(cam_i, frame_meshes(
+                scene, pts, sr.triangles, truth.X_ref, pins[:0], nrm[:0], lift,
+                oriented=True, rig="moving"))
+            uv = cam.project(pins)
+            e_all.append(np.linalg.norm(_centroids(wo - w, uv) - uv, axis=1))
+        worst[bias] = float(np.max(e_all))
+    assert worst[None] < 0.05, worst
+    assert worst[0.03] > 0.06, worst
