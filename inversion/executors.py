@@ -117,8 +117,26 @@ class SerialExecutor:
 _WORKER_MODEL: Simulate | None = None
 
 
-def _init_worker(simulate: Simulate) -> None:
+def _watch_parent(parent: int, every_s: float = 1.0) -> None:
+    """Exit this worker when the process that started it is gone (killed, crashed): a
+    worker in the middle of a long simulation would otherwise run it to the end as an
+    orphan, holding a core, since only the parent enforces the timeout (seen: two
+    workers busy for 9 minutes after ``kill`` of ``softscope invert``)."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(every_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="softscope-parent-watch", daemon=True).start()
+
+
+def _init_worker(simulate: Simulate, parent: int | None = None) -> None:
     global _WORKER_MODEL
+    if parent is not None:
+        _watch_parent(parent)
     _WORKER_MODEL = simulate
     _setup(simulate)
 
@@ -174,7 +192,7 @@ class ProcessExecutor:
         if self._pool is None:
             self._pool = cf.ProcessPoolExecutor(
                 max_workers=self.n_slots, mp_context=self._ctx,
-                initializer=_init_worker, initargs=(self.simulate,))
+                initializer=_init_worker, initargs=(self.simulate, os.getpid()))
             # start every worker (imports, model setup) before any timeout clock runs
             try:
                 cf.wait([self._pool.submit(_ping, 0.05) for _ in range(self.n_slots)])

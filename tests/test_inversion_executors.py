@@ -158,3 +158,59 @@ def test_a_setup_that_fails_is_reported_not_hung():
     with ProcessExecutor(BadSetup(), n_workers=1) as exe:
         out = list(exe.run([(0, {"x": 0.0})]))
     assert len(out) == 1 and "start-up" in out[0].error
+
+
+_ORPHAN_SCRIPT = '''
+import sys, time
+sys.path[:0] = [{repo!r}, {tests!r}]
+from inversion.executors import ProcessExecutor
+from test_inversion_executors import Model
+
+if __name__ == "__main__":
+    ex = ProcessExecutor(Model({log!r}), n_workers=2)
+    pool = ex._ensure_pool()
+    print(" ".join(map(str, pool._processes)), flush=True)
+    list(ex.run([(0, {{"x": 1.0, "mode": 3}}), (1, {{"x": 2.0, "mode": 3}})]))
+'''
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"   # a zombie has exited
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
+def test_workers_exit_when_the_run_is_killed(tmp_path):
+    """kill -9 of the process running the optimisation (the user's Ctrl-\\, the cluster's
+    scheduler, OOM): its workers in the middle of a 30 s simulation exit within seconds
+    instead of running on as orphans (they did, for 9 minutes, before the watchdog)."""
+    import subprocess
+    import sys
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    script = tmp_path / "run.py"
+    script.write_text(_ORPHAN_SCRIPT.format(repo=os.path.dirname(here), tests=here,
+                                            log=str(tmp_path)))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        pids = [int(v) for v in proc.stdout.readline().split()]
+        assert len(pids) == 2 and all(_alive(p) for p in pids)
+        time.sleep(1.5)                       # both jobs are running (30 s each)
+        assert all(_alive(p) for p in pids)
+        proc.kill()
+        proc.wait()
+        t0 = time.time()
+        while any(_alive(p) for p in pids) and time.time() - t0 < 15:
+            time.sleep(0.2)
+        assert not any(_alive(p) for p in pids), "workers outlived the killed run"
+        assert time.time() - t0 < 10
+    finally:
+        proc.kill()
+        for p in pids if "pids" in dir() else []:
+            try:
+                os.kill(p, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
