@@ -399,14 +399,17 @@ def default_mesh(length_mm: float, width_mm: float, thickness_mm: float,
     """The inversion's default hex mesh: cells of about 2.5 mm along x, 4.2 mm along y
     and 4 through a thickness of a few mm (20 x 6 x 4 for the 50 x 25 x 3 mm paper beam).
 
-    With a membrane (a thin stiff layer on a face), 1 mm along x and 2 through the
-    thickness (plus the membrane's own layer): 100 x 6 x 2 for the experiment beam. The
-    2.5 mm cells put the membrane's modulus a third low there (4 % in the force) from the
-    truth's own noise-free pins; 1 mm cells are within 2 % (0.14 %) and cost less
-    (docs/fe_inversion.md, "The inversion mesh")."""
+    With a membrane (a thin stiff layer on a face), 1 mm along x, about 3.2 mm across and 3
+    through the thickness (plus the membrane's own layer): 100 x 8 x 3 for the experiment
+    beam. The 2.5 mm cells put the membrane's modulus a third low there (4 % in the force)
+    from the truth's own noise-free pins; 1 mm cells fix the force. Across the width the
+    pins' sideways motion near the membrane's ends needs the finer cells: 100 x 6 x 2 gave
+    chi2 6124 at the truth's parameters against its pins (tracker's frame and sigmas),
+    100 x 8 x 3 1485, and the six-parameter fit from video went from E_a*W_z +9.7 %, edges
+    0.28 mm off, to +4.9 % and 0.12 mm (docs/fe_inversion.md, "The inversion mesh")."""
     if membrane:
-        return (max(4, math.ceil(length_mm / 1.0 - 1e-9)), max(2, math.ceil(width_mm / 4.2)),
-                2)
+        return (max(4, math.ceil(length_mm / 1.0 - 1e-9)), max(2, math.ceil(width_mm / 3.2)),
+                3)
     return (max(4, math.ceil(length_mm / 2.5 - 1e-9)), max(2, math.ceil(width_mm / 4.2)),
             max(2, min(8, math.ceil(4 * thickness_mm / 3 - 1e-9))))
 

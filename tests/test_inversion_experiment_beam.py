@@ -7,8 +7,9 @@ load cell written as force.csv) -> ``softscope calibrate`` -> ``softscope track`
 ``softscope invert``, all through the command line. Cheap settings: the ramp up only
 (15 frames at 15 fps), 8 calibration views, 2 x 2 supersampling, no MP4.
 
-The inversion runs on the default mesh for a membrane beam, 100 x 6 x 2 cells: 1 mm along
-x like the truth (never the truth's mesh). The 2.5 mm cells of the plain default (40 x 6 x 4)
+The inversion runs on the default mesh for a membrane beam, 100 x 8 x 3 cells: 1 mm along
+x like the truth, 3.1 mm across (the truth: 2.5) and 1 mm through the thickness (the
+truth: 0.75), never the truth's mesh. The 2.5 mm cells of the plain default (40 x 6 x 4)
 are far off on this beam (E_a 34 % low on the noise-free truth; docs/fe_inversion.md), and
 E_a is sensitive to the tracking's systematic errors, so the 2 % criterion is about the
 whole chain, not only the optimiser.
@@ -85,7 +86,7 @@ def test_moduli_with_the_membrane_known_from_rendered_video(recording):
     t = _truth(recording)
     doc = _invert(recording, "inv2", None, "--budget", "30", "--batch", "4", "--levels", "6")
     assert doc["inputs"]["force_source"].endswith("observations.force_csv")
-    assert doc["model"]["mesh"] == [100, 6, 2]   # the membrane beam's default
+    assert doc["model"]["mesh"] == [100, 8, 3]   # the membrane beam's default
     # the tracker's roll rule is applied to the simulation too (read from trajectories.npz),
     # with the registration's 6 nuisance parameters profiled out. Measured: E_b -0.13 %,
     # E_a -1.7 % (reduced chi2 2.1; frame as tracked: -0.30 %, +0.7 %, reduced chi2 6.0;

@@ -35,6 +35,11 @@ softscope demo --out /tmp/demo --json
 #: The demo's recording: shorter and with fewer calibration views than the synth default,
 #: so the whole demo stays within a few minutes on two cores.
 DEMO_SET = {"fps": 15.0, "board.n_views": 12}
+#: the demo's inversion mesh, pinned: the membrane beam's default became 100 x 8 x 3 (the
+#: six-parameter membrane case needs the width resolved), and the diagnosis's refinements
+#: of that (200 x 8 x 3, 100 x 16 x 6) would triple the demo's time; the demo's story,
+#: gravity named and E_b / E_a corrected, was measured on this one (docs/diagnosis.md)
+DEMO_MESH = [100, 6, 2]
 DEMO_BUDGET = 40
 
 
@@ -75,7 +80,8 @@ def make_recording(out: str | Path, effect: str = "gravity", seed: int = 0,
     out = Path(out)
     effects = parse_effects([effect])
     scene_set = dict(DEMO_SET if scene_set is None else scene_set)
-    inv = {"budget": int(budget), "workers": 2, "seed": 0, **(inversion or {})}
+    inv = {"budget": int(budget), "workers": 2, "seed": 0, "mesh": list(DEMO_MESH),
+           **(inversion or {})}
     dia = {"enabled": True, "alpha": 0.01, **(diagnosis or {})}
     settings = {"effects": effects, "seed": seed, "set": scene_set, "inversion": inv,
                 "diagnosis": dia,
