@@ -321,6 +321,34 @@ def test_invert_resume_of_a_finished_run_simulates_nothing_and_reports_the_same(
     assert again["parameters"]["E_a"]["value"] == cli_run["parameters"]["E_a"]["value"]
 
 
+def test_invert_check_mesh_auto_doubles_the_mesh_and_widens_the_sigmas(cli_case, cli_run,
+                                                                       capsys):
+    """``--check-mesh auto``: one simulation on the inversion's mesh with twice the cells
+    along each axis at the optimum, its shift counted in the sigmas. Here the data are the
+    12 x 4 x 2 model's own (noise-free), so the finer mesh's shift is all the sigma there
+    is: the sigmas grow, the values stay."""
+    import json
+    import shutil
+
+    from softscope.cli import main
+
+    d = cli_case[0]
+    shutil.copytree(d / "inv", d / "inv_chk")
+    args = _invert_args(d)
+    args[args.index("--out") + 1] = str(d / "inv_chk")
+    assert main(args + ["--resume", "--check-mesh", "auto"]) == 0
+    doc = json.loads((d / "inv_chk" / "result.json").read_text())
+    assert doc["model"]["check_mesh"] == [2 * n for n in CLI_MESH]
+    for n in ("E_b", "E_a"):
+        before, after = cli_run["parameters"][n], doc["parameters"][n]
+        assert after["value"] == before["value"]
+        assert after["factor"] > before["factor"], (n, before["factor"], after["factor"])
+        assert "sigma includes the model error: the" in after["note"], after["note"]
+    assert main(args + ["--resume", "--check-mesh", "fine"]) == 2
+    assert "--check-mesh 'fine': expected three positive integers NX,NY,NZ or 'auto'" \
+        in capsys.readouterr().err
+
+
 def test_invert_command_input_errors_name_the_file_and_line(cli_case, tmp_path, capsys):
     from softscope.cli import main
 

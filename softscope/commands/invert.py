@@ -247,10 +247,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--levels", type=int, metavar="N",
                    help="lift levels solved, interpolated to the frames (default: "
                    "[inversion] levels, else 32)")
-    p.add_argument("--check-mesh", metavar="NX,NY,NZ",
+    p.add_argument("--check-mesh", metavar="NX,NY,NZ|auto",
                    help="after the fit, run the model once on this (finer) mesh at the "
                    "optimum and count its shift of the parameters in their sigmas "
-                   "(a discretisation-error term)")
+                   "(a discretisation-error term); 'auto': the inversion's mesh with "
+                   "twice the cells along each axis")
     p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
                    help="how a cell partly inside the inclusion mixes the two moduli "
                    "(default: the FE model's, geometric)")
@@ -418,16 +419,19 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _mesh(text: str | None, option: str = "--mesh") -> tuple[int, int, int] | None:
+def _mesh(text: str | None, option: str = "--mesh", auto: bool = False
+          ) -> tuple[int, int, int] | str | None:
     if not text:
         return None
+    if auto and text.strip().lower() == "auto":
+        return "auto"
     try:
         m = tuple(int(v) for v in text.split(","))
         if len(m) != 3 or min(m) < 1:
             raise ValueError
     except ValueError:
-        raise InputError(f"{option} {text!r}: expected three positive integers NX,NY,NZ") \
-            from None
+        raise InputError(f"{option} {text!r}: expected three positive integers NX,NY,NZ"
+                         + (" or 'auto'" if auto else "")) from None
     return m  # type: ignore[return-value]
 
 
@@ -439,7 +443,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            sigma_mm: float | None = None, force_sigma_n: float | None = None,
            timeout: float | None = None, progress: Any = None,
            blend: str | None = None,
-           check_mesh: tuple[int, int, int] | None = None,
+           check_mesh: tuple[int, int, int] | str | None = None,
            frame: str = "auto") -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
@@ -507,6 +511,10 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
 
     model = observation_model(exp, problem, actuator_x=act_x, y=y, sigma=s)
     check = None
+    if isinstance(check_mesh, str):
+        if check_mesh != "auto":
+            raise InputError(f"--check-mesh {check_mesh!r}: expected NX,NY,NZ or 'auto'")
+        check_mesh = tuple(2 * int(n) for n in problem.mesh)    # type: ignore[assignment]
     if check_mesh is not None:
         cp = exp.to_problem(mesh=check_mesh, levels=levels)
         if cp.mesh == problem.mesh:
@@ -620,7 +628,7 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
                      mesh=_mesh(args.mesh), levels=args.levels, sigma_mm=args.sigma_mm,
                      force_sigma_n=args.force_sigma_n, timeout=args.timeout,
                      progress=on_progress, blend=args.blend,
-                     check_mesh=_mesh(args.check_mesh, "--check-mesh"), frame=args.frame)
+                     check_mesh=_mesh(args.check_mesh, "--check-mesh", auto=True), frame=args.frame)
     finally:
         bar.close()
     text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
