@@ -1,6 +1,6 @@
 """The experiment beam from rendered video, as the paper's experiment cases (issue #5).
 
-``softscope synth`` (FE truth on 100 x 10 x 4 hex8 plus the 0.1 mm membrane layer: the
+``softscope synth`` (FE truth on 130 x 10 x 4 hex8 plus the 0.1 mm membrane layer: the
 100 x 25 x 3 mm PDMS beam, E_b = 4e5 Pa, clamped over 10 mm at both ends, lifted 30 mm by a
 pusher at x = 50 mm, a 40 mm polyimide membrane of E_a = 1.2e8 Pa on the bottom face; the
 load cell written as force.csv) -> ``softscope calibrate`` -> ``softscope track`` ->
@@ -8,8 +8,9 @@ load cell written as force.csv) -> ``softscope calibrate`` -> ``softscope track`
 (15 frames at 15 fps), 8 calibration views, 2 x 2 supersampling, no MP4.
 
 The inversion runs on the default mesh for a membrane beam, 100 x 8 x 3 cells: 1 mm along
-x like the truth, 3.1 mm across (the truth: 2.5) and 1 mm through the thickness (the
-truth: 0.75), never the truth's mesh. The 2.5 mm cells of the plain default (40 x 6 x 4)
+x (the truth: 0.77 mm; its x planes meet the inversion's only every 10 mm), 3.1 mm across
+(the truth: 2.5) and 1 mm through the thickness (the truth: 0.75): never the truth's
+mesh, nor its planes. The 2.5 mm cells of the plain default (40 x 6 x 4)
 are far off on this beam (E_a 34 % low on the noise-free truth; docs/fe_inversion.md), and
 E_a is sensitive to the tracking's systematic errors, so the 2 % criterion is about the
 whole chain, not only the optimiser.
@@ -28,8 +29,13 @@ from softscope.cli import main
 
 pytestmark = pytest.mark.slow   # a rendered FE recording: about 1.5 min alone, 5 under load
 
+#: the truth on 130 cells along x: the scene's default 100 shares every x plane with the
+#: inversion's 1 mm cells, a partial inverse crime that flattered the fit (on 100 x 10 x 4
+#: the FE solution is 0.075 mm rms from a converged one, first order along x)
+TRUTH_MESH = "[130,10,4]"
 SYNTH = ["--effect", "none", "--set", "fps=15", "--set", "load.hold_s=0",
          "--set", "load.ramp_down_s=0", "--set", "board.n_views=8", "--supersample", "2",
+         "--set", f"truth_mesh={TRUTH_MESH}",
          "--calib-supersample", "2", "--no-mp4", "-q"]
 
 
@@ -88,10 +94,10 @@ def test_moduli_with_the_membrane_known_from_rendered_video(recording):
     assert doc["inputs"]["force_source"].endswith("observations.force_csv")
     assert doc["model"]["mesh"] == [100, 8, 3]   # the membrane beam's default
     # the tracker's roll rule is applied to the simulation too (read from trajectories.npz),
-    # with the registration's 6 nuisance parameters profiled out. Measured: E_b -0.13 %,
-    # E_a -1.7 % (reduced chi2 2.1; frame as tracked: -0.30 %, +0.7 %, reduced chi2 6.0;
-    # the truth's own pins: -0.34 %, +1.5 %). E_a is the fragile one: -2.1 % with 16 lift
-    # levels instead of 6 (docs/fe_inversion.md)
+    # with the registration's 6 nuisance parameters profiled out. Measured on the 130-cell
+    # truth and the 100 x 8 x 3 mesh: E_b -0.97 %, E_a +1.55 %, reduced chi2 1.48, 28
+    # simulations. (Before session 5, a 100-cell truth and 100 x 6 x 2: E_b -0.13 %, E_a
+    # -1.7 %, reduced chi2 2.1; E_a -2.1 % with 16 lift levels: docs/fe_inversion.md.)
     assert doc["model"]["frame"]["rule"] == "actuator-roll", doc["model"]["frame"]
     assert doc["evaluations"] <= 30
     par = doc["parameters"]
