@@ -62,6 +62,10 @@ MAGNITUDE = {
 #: came out 4-6 % high, controls included (the inversion's corrected model aims at the
 #: converged answer, which that truth is not); on 400 x 10 x 4 the control's is +1.2 %
 TRUTH_MESH = (400, 10, 4)
+#: the inversion's mesh, pinned to the one every recorded matrix used (the membrane beam's
+#: default until session 5, now 100 x 8 x 3, whose refinements would make the matrix
+#: about three times slower); the demo pins the same one
+INV_MESH = (100, 6, 2)
 SCENE_SET = {"fps": 10.0, "board.n_views": 10, "truth_mesh": list(TRUTH_MESH)}
 
 
@@ -91,7 +95,7 @@ def render(out: Path, effects: dict[str, float], seed: int, *, calibration: bool
 
 def run_case(work: Path, name: str, effects: dict[str, float], seed: int, calib: Path | None,
              *, exclude: tuple[str, ...] = (), read_noise: float = 0.8, budget: int = 40,
-             workers: int = 2, mesh=None, levels: int = 32, say=print,
+             workers: int = 2, mesh=INV_MESH, levels: int = 32, say=print,
              rediagnose: bool = False) -> dict[str, Any]:
     """Render (if needed) and run one case; returns its row of the table. ``rediagnose``:
     keep the case's run folder (calibration, tracking, inversion cached) and redo only the
