@@ -117,26 +117,45 @@ class SerialExecutor:
 _WORKER_MODEL: Simulate | None = None
 
 
-def _watch_parent(parent: int, every_s: float = 1.0) -> None:
-    """Exit this worker when the process that started it is gone (killed, crashed): a
-    worker in the middle of a long simulation would otherwise run it to the end as an
-    orphan, holding a core, since only the parent enforces the timeout (seen: two
-    workers busy for 9 minutes after ``kill`` of ``softscope invert``)."""
+def _gone(pid: int) -> bool:
+    """True when process ``pid`` has ended (no such process, or a zombie)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _watch_parent(run_pid: int, every_s: float = 1.0) -> None:
+    """Exit this worker when the run that started it is gone (killed, crashed): a worker
+    in the middle of a long simulation would otherwise run it to the end as an orphan,
+    holding a core, since only the run enforces the timeout (seen: two workers busy for 9
+    minutes after ``kill`` of ``softscope invert``). Watched: the run's process itself
+    (with ``forkserver`` the worker's parent is the fork server, not the run) and the
+    worker's own parent."""
     import threading
+
+    parent = os.getppid()
 
     def watch() -> None:
         while True:
             time.sleep(every_s)
-            if os.getppid() != parent:
+            if os.getppid() != parent or _gone(run_pid):
                 os._exit(1)
 
     threading.Thread(target=watch, name="softscope-parent-watch", daemon=True).start()
 
 
-def _init_worker(simulate: Simulate, parent: int | None = None) -> None:
+def _init_worker(simulate: Simulate, run_pid: int | None = None) -> None:
     global _WORKER_MODEL
-    if parent is not None:
-        _watch_parent(parent)
+    if run_pid is not None:
+        _watch_parent(run_pid)
     _WORKER_MODEL = simulate
     _setup(simulate)
 

@@ -167,7 +167,7 @@ from inversion.executors import ProcessExecutor
 from test_inversion_executors import Model
 
 if __name__ == "__main__":
-    ex = ProcessExecutor(Model({log!r}), n_workers=2)
+    ex = ProcessExecutor(Model({log!r}), n_workers=2, mp_context={ctx!r})
     pool = ex._ensure_pool()
     print(" ".join(map(str, pool._processes)), flush=True)
     list(ex.run([(0, {{"x": 1.0, "mode": 3}}), (1, {{"x": 2.0, "mode": 3}})]))
@@ -183,7 +183,8 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc")
-def test_workers_exit_when_the_run_is_killed(tmp_path):
+@pytest.mark.parametrize("ctx", ["spawn", "forkserver"])
+def test_workers_exit_when_the_run_is_killed(tmp_path, ctx):
     """kill -9 of the process running the optimisation (the user's Ctrl-\\, the cluster's
     scheduler, OOM): its workers in the middle of a 30 s simulation exit within seconds
     instead of running on as orphans (they did, for 9 minutes, before the watchdog)."""
@@ -193,7 +194,7 @@ def test_workers_exit_when_the_run_is_killed(tmp_path):
     here = os.path.dirname(os.path.abspath(__file__))
     script = tmp_path / "run.py"
     script.write_text(_ORPHAN_SCRIPT.format(repo=os.path.dirname(here), tests=here,
-                                            log=str(tmp_path)))
+                                            log=str(tmp_path), ctx=ctx))
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     try:
         pids = [int(v) for v in proc.stdout.readline().split()]
