@@ -42,6 +42,8 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from softscope.commands.demo import DEMO_MESH  # noqa: E402
+
 #: how each effect's magnitude reads off the diagnosis (effect -> (parameter, truth value
 #: from the scene's magnitude m and the truth's parameters))
 MAGNITUDE = {
@@ -62,10 +64,10 @@ MAGNITUDE = {
 #: came out 4-6 % high, controls included (the inversion's corrected model aims at the
 #: converged answer, which that truth is not); on 400 x 10 x 4 the control's is +1.2 %
 TRUTH_MESH = (400, 10, 4)
-#: the inversion's mesh, pinned to the one every recorded matrix used (the membrane beam's
-#: default until session 5, now 100 x 8 x 3, whose refinements would make the matrix
-#: about three times slower); the demo pins the same one
-INV_MESH = (100, 6, 2)
+#: the inversion's mesh, pinned to the one every recorded matrix used: the demo's (the
+#: membrane beam's default until session 5, now 100 x 8 x 3, whose refinements would make
+#: the matrix about three times slower)
+INV_MESH = tuple(DEMO_MESH)
 SCENE_SET = {"fps": 10.0, "board.n_views": 10, "truth_mesh": list(TRUTH_MESH)}
 
 
