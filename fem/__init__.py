@@ -5,6 +5,8 @@ Mesh -> regions -> material -> element kernels -> assembly -> Newton / Newmark s
     from fem import box_mesh, Model, NeoHookean, Box, History
     model = Model(box_mesh(50, 25, 3, 20, 6, 4), NeoHookean(), E=1e3)        # Pa
     model.add_region(Box(center_x=40, half_x=10), E=1e6)                     # stiff box
+    # or a thin stiff film, embedded as a membrane (a layer of flat cells would lock):
+    # model.add_membrane(z=0.05, thickness=0.1, E=1.2e8, x_range=(30, 50))
     model.clamp("x0")
     model.prescribe("x1", ux=0, uy=0, uz=30, history=History.ramp())         # mm
     sol = model.solve_static(times=np.linspace(0.1, 1, 10), keypoints=[[40, 0, 3]])
@@ -15,13 +17,16 @@ Mesh -> regions -> material -> element kernels -> assembly -> Newton / Newmark s
 from fem.element import locate_points
 from fem.materials import (CompressibleNeoHookean, Material, NeoHookean, SaintVenantKirchhoff,
                            Viscoelastic, make_material)
+from fem.membrane import EmbeddedMembrane, embed_membrane
 from fem.mesh import Mesh, box_mesh, read_mesh, write_mesh
 from fem.model import ConvergenceError, History, Model, Solution
 from fem.regions import Box, Layer, RevolvedShape, Shape, blend_modulus, make_shape
 
 __all__ = [
-    "Box", "CompressibleNeoHookean", "ConvergenceError", "History", "Layer", "Material",
+    "Box", "CompressibleNeoHookean", "ConvergenceError", "EmbeddedMembrane", "History",
+    "Layer", "Material",
     "Mesh", "Model", "NeoHookean", "RevolvedShape", "SaintVenantKirchhoff", "Shape",
-    "Solution", "Viscoelastic", "blend_modulus", "box_mesh", "locate_points", "make_material",
+    "Solution", "Viscoelastic", "blend_modulus", "box_mesh", "embed_membrane", "locate_points",
+    "make_material",
     "make_shape", "read_mesh", "write_mesh",
 ]

@@ -316,3 +316,85 @@ def neo_hooke_mixed(u_e, dNdX, dV, volume, mu, bulk, p_geo, fe, Ke, g_out, theta
                 for r in range(24):
                     for t in range(24):
                         Ke[c, r, t] = Kc[r, t]
+
+
+@njit(cache=True, fastmath=True)
+def membrane_force_stiffness(u_e, G, w, fe, Ke, want_K):
+    """Embedded incompressible Neo-Hookean membrane (fem.membrane), per covered cell.
+
+    u_e (M, 8, 3) nodal displacements, G (M, Q, 8, 2) in-plane material gradients, w (M, Q)
+    thickness x area x shear modulus; psi / mu = 1/2 (tr C2 + 1/det C2 - 3), C2 = F2^T F2.
+    Adds the forces to fe (M, 24) and, if want_K, the tangents to Ke (M, 24, 24):
+    w [(F_ia G_nb) CC_abcd (F_kc G_md) + d_ik G_na S_ab G_mb], S/mu = I - C2^-1 / det C2,
+    CC/mu = 2/det C2 (Ci x Ci + sym). Returns the smallest det C2."""
+    M, Q = G.shape[0], G.shape[1]
+    F = np.empty((3, 2))
+    S = np.empty((2, 2))
+    Ci = np.empty((2, 2))
+    CC = np.empty((2, 2, 2, 2))
+    A = np.empty((3, 2, 3, 2))
+    jmin = np.inf
+    for e in range(M):
+        for q in range(Q):
+            for i in range(3):
+                for al in range(2):
+                    acc = 1.0 if i == al else 0.0
+                    for a in range(8):
+                        acc += u_e[e, a, i] * G[e, q, a, al]
+                    F[i, al] = acc
+            c00 = F[0, 0] * F[0, 0] + F[1, 0] * F[1, 0] + F[2, 0] * F[2, 0]
+            c11 = F[0, 1] * F[0, 1] + F[1, 1] * F[1, 1] + F[2, 1] * F[2, 1]
+            c01 = F[0, 0] * F[0, 1] + F[1, 0] * F[1, 1] + F[2, 0] * F[2, 1]
+            J = c00 * c11 - c01 * c01
+            if J < jmin:
+                jmin = J
+            if J <= 0.0:
+                continue
+            Ci[0, 0] = c11 / J
+            Ci[1, 1] = c00 / J
+            Ci[0, 1] = -c01 / J
+            Ci[1, 0] = -c01 / J
+            for a in range(2):
+                for b in range(2):
+                    S[a, b] = (1.0 if a == b else 0.0) - Ci[a, b] / J
+            wq = w[e, q]
+            for n in range(8):
+                for i in range(3):
+                    acc = 0.0
+                    for a in range(2):
+                        for b in range(2):
+                            acc += F[i, a] * S[a, b] * G[e, q, n, b]
+                    fe[e, 3 * n + i] += wq * acc
+            if not want_K:
+                continue
+            for a in range(2):
+                for b in range(2):
+                    for c in range(2):
+                        for d in range(2):
+                            CC[a, b, c, d] = 2.0 / J * (Ci[a, b] * Ci[c, d] + 0.5 * (
+                                Ci[a, c] * Ci[b, d] + Ci[a, d] * Ci[b, c]))
+            for i in range(3):
+                for b in range(2):
+                    for k in range(3):
+                        for d in range(2):
+                            acc = 0.0
+                            for a in range(2):
+                                for c in range(2):
+                                    acc += F[i, a] * CC[a, b, c, d] * F[k, c]
+                            A[i, b, k, d] = acc
+            for n in range(8):
+                for m in range(8):
+                    gsg = 0.0
+                    for a in range(2):
+                        for b in range(2):
+                            gsg += G[e, q, n, a] * S[a, b] * G[e, q, m, b]
+                    for i in range(3):
+                        for k in range(3):
+                            acc = 0.0
+                            for b in range(2):
+                                for d in range(2):
+                                    acc += G[e, q, n, b] * A[i, b, k, d] * G[e, q, m, d]
+                            if i == k:
+                                acc += gsg
+                            Ke[e, 3 * n + i, 3 * m + k] += wq * acc
+    return jmin

@@ -270,6 +270,7 @@ class Model:
         self._body: np.ndarray | None = None
         self._mass: tuple[np.ndarray, sp.csr_matrix] | None = None
         self._locations: dict[bytes, object] = {}
+        self.membranes: list = []
 
     # ------------------------------------------------------------------ set-up
     def __getstate__(self):
@@ -306,6 +307,19 @@ class Model:
         f = shape.volume_fraction(self.mesh.points, self.mesh.cells, n_sub=n_sub)
         self.E_cells = blend_modulus(self.E_cells, float(E), f, blend)
         return f
+
+    def add_membrane(self, z: float, thickness: float, E: float,
+                     x_range: tuple[float, float] = (-np.inf, np.inf),
+                     y_range: tuple[float, float] = (-np.inf, np.inf)):
+        """Embed a thin stiff film (modulus ``E`` Pa, ``thickness`` mm) on the material
+        plane Z = ``z`` over ``x_range`` x ``y_range`` (mm), as a membrane inside the cells
+        it crosses (:mod:`fem.membrane`; the cells keep their modulus). Returns it."""
+        from fem.membrane import embed_membrane
+
+        m = embed_membrane(self.mesh.points, self.mesh.cells, z, thickness, E, x_range,
+                           y_range)
+        self.membranes.append(m)
+        return m
 
     def clamp(self, where, components: str = "xyz") -> None:
         name, nodes = _as_nodes(self.mesh, where)
@@ -490,6 +504,16 @@ class Model:
                 aux = (g, theta)
             if want_K:
                 kernels.scatter_add(Ke.ravel(), pat.index, data)
+        for m in self.membranes:
+            fm, Km, jm = m.evaluate(u_e[m.cells], m.shear_excess(self.E_cells), want_K)
+            if not jm > 0:
+                raise _StepFailed("membrane folded (area ratio <= 0)")
+            np.add.at(fe, m.cells, fm)
+            if want_K:
+                idx = pat.index.reshape(Cn, 576)[m.cells].ravel()
+                kernels.scatter_add(np.ascontiguousarray(Km).ravel(), idx, data)
+                if Ke.shape[0] == Cn:
+                    np.add.at(Ke, m.cells, Km)
         r = np.zeros(pat.ndof)
         kernels.scatter_vec(fe, pat.dofs, r)
         return r, (data if want_K else None), new_state, Ke, aux
