@@ -65,7 +65,8 @@ def supports_from_scene(scene: Scene) -> tuple[tuple[Support, ...], int | None]:
 
 
 def inclusion_from_scene(scene: Scene) -> tuple[str | None, dict[str, float], list[float]]:
-    """Inclusion kind, its parameters (C_x, W_x, C_z, W_z, E_a) and z node planes."""
+    """Inclusion kind, its parameters (C_x, W_x, C_z, W_z, E_a) and z node planes (a
+    membrane is embedded as a membrane, fem.membrane, and needs none)."""
     g = scene.geometry
     if scene.membrane is not None:
         m = scene.membrane
@@ -74,7 +75,7 @@ def inclusion_from_scene(scene: Scene) -> tuple[str | None, dict[str, float], li
         t = m.thickness_mm
         params = {"C_x": m.center_x_mm, "W_x": m.length_mm / 2, "C_z": t / 2, "W_z": t / 2,
                   "E_a": scene.materials.E_a_pa}
-        return "box", params, [t]
+        return "membrane", params, []
     if scene.stiff_box is not None:
         b = scene.stiff_box
         return "box", {"C_x": 0.5 * (b.x_min_mm + b.x_max_mm),
@@ -90,9 +91,6 @@ def problem_from_scene(scene: Scene, mesh: tuple[int, int, int] | None = None,
     g = scene.geometry
     sup, lifted = supports_from_scene(scene)
     kind, inc, zb = inclusion_from_scene(scene)
-    if scene.membrane is not None and "membrane_offset" in scene.effects:
-        off = scene.effects["membrane_offset"]
-        zb = zb + [off, off + scene.membrane.thickness_mm]
     times = scene.times
     # the frame times themselves are in the history, so that the lift at a frame is the
     # reported one exactly (a chord of the smoothstep would be a concealed actuator error)

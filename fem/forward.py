@@ -87,7 +87,11 @@ class BeamProblem:
     ``lift_times``/``lift_mm`` is the reported lift history; ``frame_times`` the instants
     to predict; ``pins`` (P, 3) material coordinates; ``force_from`` the index of the
     support whose vertical reaction a load cell measures (None: no force observation).
-    ``inclusion``: None or ``"box"`` (C_x, W_x, C_z, W_z; the membrane is a thin box).
+    ``inclusion``: None, ``"box"`` (C_x, W_x and optionally C_z, W_z: a box of cells whose
+    modulus is blended by volume fraction, ``blend``) or ``"membrane"`` (a thin stiff film
+    of thickness 2 W_z at height C_z over x in C_x -+ W_x, full width, embedded in the
+    cells as a membrane, :mod:`fem.membrane`: a film meshed as a layer of flat hex8 cells
+    locks, a membrane does not; ``blend`` plays no part).
     ``defaults``: values of the parameters not given to a call.
     ``levels``: for rate-independent models, solve at this many lift levels and
     interpolate (cubic spline in the lift) instead of solving every frame; 0 = every
@@ -150,6 +154,9 @@ class BeamProblem:
         object.__setattr__(self, "defaults", dict(self.defaults))
         if self.follow_inclusion and self.inclusion is None:
             raise InputError("follow_inclusion needs an inclusion")
+        if self.inclusion not in (None, "box", "membrane"):
+            raise InputError(f"unknown inclusion kind {self.inclusion!r}: use 'box' or "
+                             "'membrane'")
 
     def with_defaults(self, **kw: float) -> "BeamProblem":
         d = dict(self.defaults)
@@ -349,6 +356,18 @@ class ForwardModel:
             cz = params.get("C_z")
             if cz is not None:
                 cz = cz + params["membrane_dz"]
+        if p.inclusion == "membrane":
+            if cz is None or params.get("W_z") is None:
+                raise InputError("a membrane needs C_z and W_z (its mid-height and "
+                                 "half-thickness, mm)")
+            if not params["W_z"] > 0:
+                raise InputError(f"membrane half-thickness W_z must be > 0 mm, got "
+                                 f"{params['W_z']}")
+            w = max(params["W_x"], 0.0)
+            if w > 0:
+                model.add_membrane(cz, 2.0 * params["W_z"], params["E_a"],
+                                   x_range=(params["C_x"] - w, params["C_x"] + w))
+        elif p.inclusion is not None:
             shape = Box(center_x=params["C_x"], half_x=max(params["W_x"], 0.0), center_z=cz,
                         half_z=None if params.get("W_z") is None else max(params["W_z"], 0.0))
             model.add_region(shape, params["E_a"], blend=p.blend)

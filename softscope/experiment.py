@@ -567,12 +567,14 @@ class Experiment(_Strict):
         return tuple(sup), lifted
 
     def inclusion(self) -> tuple[str | None, dict[str, float], list[float]]:
-        """Inclusion kind (``"box"`` or None), its geometry parameters (mm) and z planes."""
+        """Inclusion kind (``"membrane"``, ``"box"`` or None), its geometry parameters (mm)
+        and z planes. A membrane is a film embedded as a membrane (fem.membrane): it needs
+        no node planes."""
         if self.membrane is not None:
             m = self.membrane
             t = m.thickness_mm
-            return "box", {"C_x": m.center_x_mm, "W_x": m.length_mm / 2, "C_z": t / 2,
-                           "W_z": t / 2}, [t]
+            return "membrane", {"C_x": m.center_x_mm, "W_x": m.length_mm / 2, "C_z": t / 2,
+                                "W_z": t / 2}, []
         if self.stiff_box is not None:
             b = self.stiff_box
             return "box", {"C_x": 0.5 * (b.x_min_mm + b.x_max_mm),
