@@ -17,7 +17,8 @@ import numpy as np
 from softscope.errors import ComputationError, InputError
 
 from .executors import make_executor
-from .identifiability import SCAN_FRACTIONS, IdentifiabilityReport, analyze, model_check
+from .identifiability import (SCAN_FRACTIONS, IdentifiabilityReport, analyze, model_check,
+                             refine_on_check)
 from .observations import Observations, PredictionError
 from .optimizer import BayesOptimizer
 from .polish import (central_difference_jacobian, finite_difference_jacobian,
@@ -180,7 +181,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
              identify: bool = True, scan: bool = True,
              rel_step: float = 1e-6, callback: Callable[[Progress], None] | None = None,
              check: Callable[[Mapping[str, Any]], Any] | None = None,
-             check_label: str = "the check model",
+             check_label: str = "the check model", check_steps: int = 0,
              **optimizer_options: Any) -> InversionResult:
     """Fit ``space``'s parameters of ``simulate`` to ``observations``.
 
@@ -237,6 +238,11 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
         in this process at the optimum: its shift of the optimum is added to the
         identified parameters' sigmas as a model-error term
         (:func:`~inversion.identifiability.model_check`). Not counted in ``budget``.
+    check_steps : int
+        0: as above. N > 0: instead move the result onto the check model's optimum, by up
+        to N Gauss-Newton steps on its residuals with this model's Jacobian (one check
+        simulation a step, :func:`~inversion.identifiability.refine_on_check`); the values
+        reported are the check model's, and a third of the move counts in the sigmas.
     **optimizer_options
         Passed to :class:`~inversion.optimizer.BayesOptimizer` (``temperature``, ``kappa``,
         ``design``, ``n_estimators``, ...).
@@ -399,8 +405,22 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
                     except Exception as e:  # noqa: BLE001 - reported, never fatal
                         message += f"; model check failed: {type(e).__name__}: {e}"
                     else:
-                        report = model_check(report, space, active, jac, r_best, r_chk,
-                                             check_label)
+                        if check_steps > 0:
+                            def check_res(z: np.ndarray) -> np.ndarray | None:
+                                if feasible is not None and not feasible(z):
+                                    return None
+                                try:
+                                    return obs.residuals(check(space.from_search(z)))
+                                except Exception:  # noqa: BLE001 - the step is refused
+                                    return None
+
+                            report, _, _ = refine_on_check(report, space, active, z_best,
+                                                           jac, r_chk, check_res,
+                                                           steps=check_steps,
+                                                           label=check_label)
+                        else:
+                            report = model_check(report, space, active, jac, r_best, r_chk,
+                                                 check_label)
         trials = tuple(opt.trials)
         best_tid = next((t.trial_id for t in trials if np.asarray(t.z).tobytes()
                          == np.asarray(z_best).tobytes() and t.status == "ok"), best.trial_id)

@@ -650,3 +650,97 @@ def model_check(report: IdentifiabilityReport, space: Space, active: Sequence[in
 
     return replace(report, estimates=estimates, combinations=tuple(combos),
                    notes=tuple(report.notes) + (note,))
+
+
+def refine_on_check(report: IdentifiabilityReport, space: Space, active: Sequence[int],
+                    z: np.ndarray, jacobian: np.ndarray, residuals_check: np.ndarray,
+                    check_residuals: Callable[[np.ndarray], np.ndarray | None],
+                    steps: int = 4, remainder: float = 1.0 / 3.0,
+                    label: str = "a finer model") -> tuple[IdentifiabilityReport, np.ndarray,
+                                                            list[float]]:
+    """Move the optimum onto the check model: Gauss-Newton steps on its residuals with this
+    model's Jacobian (one check simulation a step).
+
+    From ``z`` (this model's optimum; ``residuals_check`` the check model's weighted
+    residuals there) each step is ``dz = -(J^T J)^+ J^T r_check`` on the measured (stiff)
+    directions only, so flat directions and their equivalence ranges stay as analysed.
+    It stops when a step moves every identified coordinate by less than a tenth of its
+    sigma, when chi2 on the check model stops falling, or after ``steps`` steps.
+
+    The report's identified values and combinations move to the check model's optimum;
+    their sigmas count ``remainder`` times the total move as the check model's own
+    discretisation error (1/3: second-order convergence when the cells halve, measured for
+    the membrane beam, docs/fe_inversion.md). Returns the new report, the refined ``z``
+    and the check model's chi2 per step (first: at ``z``).
+    """
+    J = np.asarray(jacobian, dtype=float)
+    scale = max(1.0, report.reduced_chi2) if report.dof > 0 else 1.0
+    cov = np.asarray(report.covariance_z, dtype=float) / scale
+    act = np.asarray(active, dtype=int)
+    names = [space.parameters[i].name for i in act]
+    sig = np.array([(report.estimates[n].sigma_z or np.inf)
+                    if report.estimates[n].status == "identified" else np.inf for n in names])
+    z0 = np.asarray(z, dtype=float).copy()
+    zc, r = z0.copy(), np.asarray(residuals_check, dtype=float)
+    chi2s = [float(r @ r)]
+    lo, hi = np.asarray(space.lower, float), np.asarray(space.upper, float)
+    for _ in range(max(int(steps), 0)):
+        d = -cov @ (J.T @ r)
+        zn = zc.copy()
+        zn[act] = np.clip(zc[act] + d, lo[act], hi[act])
+        rn = check_residuals(zn)
+        if rn is None:
+            break
+        rn = np.asarray(rn, dtype=float)
+        if float(rn @ rn) >= chi2s[-1]:
+            break
+        zc, r = zn, rn
+        chi2s.append(float(r @ r))
+        if np.all(np.abs(d) < 0.1 * sig):
+            break
+    move = zc[act] - z0[act]
+    estimates = dict(report.estimates)
+    limited = []
+    for j, n in enumerate(names):
+        e = estimates[n]
+        if e.status != "identified" or e.sigma_z is None:
+            continue
+        sz = float(math.hypot(e.sigma_z, remainder * move[j]))
+        if e.log:
+            v = e.value * 10**move[j]
+            f = 10**sz
+            new = dict(value=v, sigma_z=sz, sigma=v * math.log(10) * sz, factor=f,
+                       interval=(v / f, v * f))
+            shown = f"{'x' if move[j] >= 0 else '/'} {10**abs(move[j]):.4g}"
+        else:
+            v = e.value + move[j]
+            new = dict(value=v, sigma_z=sz, sigma=sz, interval=(v - sz, v + sz))
+            shown = f"{move[j]:+.4g}{(' ' + e.unit) if e.unit else ''}"
+        note = (f"value from {label}: {len(chi2s) - 1} Gauss-Newton step(s) moved it by "
+                f"{shown} from this mesh's {_fmt(e.value)}; sigma counts "
+                f"{remainder:.2g} of that move as {label}'s own error")
+        if abs(move[j]) > 2 * e.sigma_z:
+            limited.append(n)
+        estimates[n] = ParameterEstimate(**{**e.to_dict(), **new,
+                                            "note": "; ".join(x for x in (e.note, note) if x)})
+    combos = []
+    for c in report.combinations:
+        if len(c.coefficients) == len(move):
+            d = float(np.dot(c.coefficients, move))
+            v = c.value * 10**d if c.log else c.value + d
+            new_c = Combination(c.label, v, float(math.hypot(c.sigma_z, remainder * d)), c.log,
+                                c.unit, c.coefficients)
+            for n, e in estimates.items():
+                if c.text() in e.note:
+                    estimates[n] = ParameterEstimate(**{**e.to_dict(), "note": e.note.replace(
+                        c.text(), new_c.text())})
+            c = new_c
+        combos.append(c)
+    note = (f"refined on {label}: chi2 there {' -> '.join(f'{x:.4g}' for x in chi2s)} "
+            f"(this model {report.chi2:.4g}); values are {label}'s optimum")
+    if limited:
+        note += "; moved by more than 2 statistical sigma: " + ", ".join(limited)
+    from dataclasses import replace
+
+    return (replace(report, estimates=estimates, combinations=tuple(combos),
+                    notes=tuple(report.notes) + (note,)), zc, chi2s)

@@ -349,6 +349,31 @@ def test_invert_check_mesh_auto_doubles_the_mesh_and_widens_the_sigmas(cli_case,
         in capsys.readouterr().err
 
 
+def test_invert_refine_mesh_reports_the_finer_meshs_optimum(cli_case, cli_run, capsys):
+    """``--refine-mesh auto``: the result moves onto the doubled mesh's optimum (Gauss-Newton
+    steps there); the fit's own values stay in ``fit_value``."""
+    import json
+    import shutil
+
+    from softscope.cli import main
+
+    d = cli_case[0]
+    shutil.copytree(d / "inv", d / "inv_ref")
+    args = _invert_args(d)
+    args[args.index("--out") + 1] = str(d / "inv_ref")
+    assert main(args + ["--resume", "--refine-mesh", "auto"]) == 0
+    doc = json.loads((d / "inv_ref" / "result.json").read_text())
+    assert doc["model"]["check_mesh"] == [2 * n for n in CLI_MESH]
+    assert doc["model"]["refined_on_check_mesh"] is True
+    for n in ("E_b", "E_a"):
+        before, after = cli_run["parameters"][n], doc["parameters"][n]
+        assert after["fit_value"] == before["value"]
+        assert after["value"] != before["value"]
+        assert "value from the" in after["note"] and "Gauss-Newton" in after["note"]
+    assert main(args + ["--resume", "--refine-mesh", "auto", "--check-mesh", "auto"]) == 2
+    assert "give --check-mesh or --refine-mesh, not both" in capsys.readouterr().err
+
+
 def test_invert_command_input_errors_name_the_file_and_line(cli_case, tmp_path, capsys):
     from softscope.cli import main
 
@@ -448,3 +473,39 @@ def test_model_check_counts_the_finer_models_shift_in_the_sigmas():
         assert "the fine line moves it by" in e.note and "model-limited" in e.note
     assert any(n.startswith("model check: the fine line") for n in res.identifiability.notes)
     assert "model-limited" in res.summary()
+
+
+class _Decay:
+    """m(k, b) = b exp(-k t) (x (1 + c t)): nonlinear in k, so the refinement needs steps."""
+
+    def __init__(self, c=0.0):
+        self.t = np.linspace(0.0, 2.0, 30)
+        self.c = c
+
+    def __call__(self, params):
+        return params["b"] * np.exp(-params["k"] * self.t) * (1 + self.c * self.t)
+
+
+def test_refine_on_check_moves_the_result_to_the_finer_models_optimum():
+    """``check_steps``: Gauss-Newton steps on the check model's residuals with the fit's
+    Jacobian land on the check model's own least-squares optimum (solved here directly),
+    not the fit's; a third of the move is counted in the sigmas."""
+    from scipy.optimize import least_squares
+
+    sp = Space([Real("k", 0.1, 10.0, log=True), Real("b", 0.1, 5.0)])
+    coarse, fine = _Decay(), _Decay(c=0.08)
+    y = fine({"k": 1.5, "b": 2.0}) + np.random.default_rng(1).normal(0, 1e-3, 30)
+    obs = Observations.single(y, 1e-3)
+    plain = optimize(coarse, sp, obs, budget=80, batch_size=5, executor="serial", seed=0)
+    res = optimize(coarse, sp, obs, budget=80, batch_size=5, executor="serial", seed=0,
+                   check=fine, check_label="the fine model", check_steps=6)
+    ls = least_squares(lambda p: (fine({"k": p[0], "b": p[1]}) - y) / 1e-3, [1.0, 1.0])
+    for k, n in enumerate(("k", "b")):
+        e0, e = plain.identifiability.estimates[n], res.identifiability.estimates[n]
+        if n == "k":  # the fit's model is biased (b barely: the factor trades with k) ...
+            assert abs(e0.value - ls.x[k]) > 10 * e0.sigma
+        assert e.value == pytest.approx(ls.x[k], rel=1e-4)  # ... the refined value is not
+        move = np.log10(e.value / e0.value) if e.log else e.value - e0.value
+        assert e.sigma_z == pytest.approx(np.hypot(e0.sigma_z, move / 3), rel=1e-3)
+        assert "value from the fine model" in e.note, e.note
+    assert any(n.startswith("refined on the fine model") for n in res.identifiability.notes)

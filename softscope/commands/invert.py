@@ -252,6 +252,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "optimum and count its shift of the parameters in their sigmas "
                    "(a discretisation-error term); 'auto': the inversion's mesh with "
                    "twice the cells along each axis")
+    p.add_argument("--refine-mesh", metavar="NX,NY,NZ|auto",
+                   help="after the fit, move it onto this (finer) mesh's optimum: up to 4 "
+                   "Gauss-Newton steps there with the fit's Jacobian, one simulation on "
+                   "the finer mesh each; the values reported are the finer mesh's, and a "
+                   "third of the move counts in the sigmas. 'auto' as for --check-mesh")
     p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
                    help="how a cell partly inside the inclusion mixes the two moduli "
                    "(default: the FE model's, geometric)")
@@ -444,7 +449,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            timeout: float | None = None, progress: Any = None,
            blend: str | None = None,
            check_mesh: tuple[int, int, int] | str | None = None,
-           frame: str = "auto") -> dict[str, Any]:
+           frame: str = "auto",
+           refine_mesh: tuple[int, int, int] | str | None = None) -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
@@ -511,14 +517,20 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
 
     model = observation_model(exp, problem, actuator_x=act_x, y=y, sigma=s)
     check = None
+    if check_mesh is not None and refine_mesh is not None:
+        raise InputError("give --check-mesh or --refine-mesh, not both (--refine-mesh "
+                         "also checks)")
+    check_steps, flag = 0, "--check-mesh"
+    if refine_mesh is not None:
+        check_mesh, check_steps, flag = refine_mesh, 4, "--refine-mesh"
     if isinstance(check_mesh, str):
         if check_mesh != "auto":
-            raise InputError(f"--check-mesh {check_mesh!r}: expected NX,NY,NZ or 'auto'")
+            raise InputError(f"{flag} {check_mesh!r}: expected NX,NY,NZ or 'auto'")
         check_mesh = tuple(2 * int(n) for n in problem.mesh)    # type: ignore[assignment]
     if check_mesh is not None:
         cp = exp.to_problem(mesh=check_mesh, levels=levels)
         if cp.mesh == problem.mesh:
-            raise InputError(f"--check-mesh {','.join(map(str, check_mesh))} is the "
+            raise InputError(f"{flag} {','.join(map(str, check_mesh))} is the "
                              "inversion's own mesh: give a finer one")
         import dataclasses
 
@@ -535,7 +547,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                    n_workers=None if scheduler or workers == 1 else workers, timeout=timeout,
                    journal=str(journal), seed=seed, callback=progress, check=check,
                    check_label=None if check is None else
-                   f"the {'x'.join(map(str, check.problem.mesh))} mesh")
+                   f"the {'x'.join(map(str, check.problem.mesh))} mesh",
+                   check_steps=check_steps)
     wall = time.time() - t0
     frame_doc = {"rule": rule, "why": rule_why, "actuator_x_mm": act_x}
     if isinstance(model, TrackedFrameModel):
@@ -547,8 +560,11 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     params = {}
     for n in space.names:
         e = rep.estimates.get(n) if rep is not None else None
+        moved = bool(check_steps) and e is not None and e.status == "identified"
         params[n] = {
-            "value": float(res.best_params[n]), "unit": space[n].unit,
+            # refined onto the finer mesh: its optimum (the fit's own is "fit_value")
+            "value": float(e.value) if moved else float(res.best_params[n]),
+            "fit_value": float(res.best_params[n]), "unit": space[n].unit,
             "status": res.status[n], "sigma": res.sigma[n],
             "factor": None if e is None else e.factor,
             "interval": None if e is None or e.interval is None else list(e.interval),
@@ -575,6 +591,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                   "material": problem.material, "inclusion": problem.inclusion,
                   "blend": problem.blend,
                   "check_mesh": None if check is None else list(check.problem.mesh),
+                  "refined_on_check_mesh": bool(check_steps),
                   "frame": frame_doc, "pin_height_mm": float(exp.pins.height_mm or 0.0),
                   "defaults": dict(problem.defaults)},
         "executor": scheduler or (f"{workers} local processes" if workers > 1
@@ -628,7 +645,9 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
                      mesh=_mesh(args.mesh), levels=args.levels, sigma_mm=args.sigma_mm,
                      force_sigma_n=args.force_sigma_n, timeout=args.timeout,
                      progress=on_progress, blend=args.blend,
-                     check_mesh=_mesh(args.check_mesh, "--check-mesh", auto=True), frame=args.frame)
+                     check_mesh=_mesh(args.check_mesh, "--check-mesh", auto=True),
+                     frame=args.frame,
+                     refine_mesh=_mesh(args.refine_mesh, "--refine-mesh", auto=True))
     finally:
         bar.close()
     text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
