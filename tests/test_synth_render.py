@@ -249,11 +249,13 @@ def test_a_decal_is_not_hidden_by_the_surface_it_lies_on():
     """At full lift the FE truth bends the experiment beam hard beside the membrane's ends:
     a flat decal tangent at a pin there has its rim below the drawn surface, and the
     cameras see it at a grazing angle. Its depth bias is along its normal and covers the
-    surface's own sag (:func:`data_synth.rig.decal_sag_mm`), so the blob centre stays the
-    projected pin (measured 0.043 px at most). With a bias of 0.03 mm the surface hides
-    part of some rims and moves their centres (0.07-0.1 px, measured); the fixed 0.1 mm
-    depth bias of before moved pin images by 0.1-0.3 px at fps 15 and biased the
-    inversion's membrane."""
+    surface's own sag (:func:`data_synth.rig.decal_sag_mm`), so no rim is hidden: a bias
+    four times larger (0.4 mm) changes no blob centre, and each stays within 0.06 px of the
+    projected pin (measured 0.056 px at most since the membrane is a membrane and the beam
+    bends harder there: the background's shading gradient under the disc, not occlusion).
+    With a bias of 0.03 mm the surface hides part of some rims and moves their centres by
+    0.2 px (measured); the fixed 0.1 mm depth bias of before moved pin images by 0.1-0.3 px
+    at fps 15 and biased the inversion's membrane."""
     from data_synth.dataset import simulate_truth
     from data_synth.rig import decal_sag_mm
 
@@ -264,8 +266,8 @@ def test_a_decal_is_not_hidden_by_the_surface_it_lies_on():
     sag = [decal_sag_mm(truth.points[k], truth.triangles, truth.pins[k], truth.pin_normals[k],
                         scene.pins.radius_mm) for k in (0, f)]
     assert sag[0] < 1e-6 and sag[1] > 0.02, sag
-    worst = {}
-    for bias in (None, 0.03):
+    worst, errs = {}, {}
+    for bias in (None, 0.4, 0.03):
         e_all = []
         for cam_i in (0, 1):
             cam = sr.cameras[cam_i]
@@ -279,5 +281,7 @@ def test_a_decal_is_not_hidden_by_the_surface_it_lies_on():
             uv = cam.project(pins)
             e_all.append(np.linalg.norm(_centroids(wo - w, uv) - uv, axis=1))
         worst[bias] = float(np.max(e_all))
-    assert worst[None] < 0.05, worst
-    assert worst[0.03] > 0.06, worst
+        errs[bias] = np.concatenate(e_all)
+    assert np.abs(errs[None] - errs[0.4]).max() < 0.005, worst  # nothing hidden
+    assert worst[None] < 0.06, worst
+    assert worst[0.03] > 0.1, worst

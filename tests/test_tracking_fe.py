@@ -70,12 +70,13 @@ def test_fe_truth_ids_and_camera_frame_accuracy(fe):
     frac, swaps = _ids(res, truth)
     assert frac >= 0.999 and swaps == 0, (frac, swaps)
     # Before registration (the true cameras' world is the specimen frame): the stereo
-    # error alone. Measured 0.024 mm RMS, 0.011 mm median (0.030 mm RMS before the decals'
-    # depth bias followed the surface's sag, 82cfc6b; with a plane background under every
-    # pin it was 0.069 mm: a thin pin in a shading valley at full lift was fitted ~1 px
-    # off). The grazing pins carry the largest errors and say so through their covariance:
-    # the worst pin (beside the membrane's end: 0.039 mm mean error) has a sigma of 0.065
-    # mm, 1.9 x the median, which covers its error.
+    # error alone. Measured 0.034 mm RMS since the truth's membrane is a membrane (the beam
+    # bends harder beside its ends; 0.024 mm RMS, 0.011 mm median before; 0.030 mm RMS
+    # before the decals' depth bias followed the surface's sag, 82cfc6b; with a plane
+    # background under every pin it was 0.069 mm: a thin pin in a shading valley at full
+    # lift was fitted ~1 px off). The grazing pins carry the largest errors and say so
+    # through their covariance: the worst pin (beside the membrane's end: 0.039 mm mean
+    # error before) has a sigma of 0.065 mm, 1.9 x the median, which covers its error.
     e = np.linalg.norm(res.Y - T, axis=-1)
     assert np.isfinite(e).mean() > 0.995
     assert np.sqrt(np.nanmean(e ** 2)) < 0.045, np.sqrt(np.nanmean(e ** 2))
@@ -168,11 +169,14 @@ def test_fe_truth_registration_refined_against_a_coarser_simulation(fe):
     Z, info = refine_registration(res.X, S, X, 50.0, np.asarray(truth["lift_mm"]), sig)
     rms = lambda A: float(np.sqrt(np.nanmean(np.sum((A - T) ** 2, -1))))  # noqa: E731
     cam = rms(res.Y)
-    # measured: 0.111 mm registered, 0.0305 mm refined, camera frame 0.024 mm; roll -0.53
-    # deg. (Before 82cfc6b the camera frame was 0.030 mm and the refined frame 0.031: the
-    # refined error did not change; what is left of it is this coarser simulation's, which
-    # reaches the camera frame when the simulation is the truth: the test above.)
+    # measured: 0.128 mm registered, 0.0389 mm refined, camera frame 0.034 mm; roll -0.53
+    # deg. (Before the membrane was a membrane, fem.membrane, the truth's locked membrane
+    # layer bent the beam less sharply beside its ends: camera frame 0.024 mm, refined
+    # 0.0305, registered 0.111. The decals there now sit on a harder bend, and the
+    # tracker's image error grows with it (test_synth_render: 0.043 -> 0.056 px). What is
+    # left of the refined error beyond the camera frame's is this coarser simulation's,
+    # which reaches the camera frame when the simulation is the truth: the test above.)
     assert -0.65 < info["roll_deg"] < -0.35, info
-    assert rms(Z) < 0.035 and rms(Z) < 0.3 * rms(res.X), (rms(Z), cam, rms(res.X))
-    assert rms(Z) < 1.4 * cam, (rms(Z), cam)
+    assert rms(Z) < 0.045 and rms(Z) < 0.35 * rms(res.X), (rms(Z), cam, rms(res.X))
+    assert rms(Z) < 1.25 * cam, (rms(Z), cam)
     assert info["rest_rms_after_mm"] < info["rest_rms_before_mm"], info
