@@ -30,35 +30,6 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def cantilever(kind: str, nx: int, L=60.0, H=3.0, b=2.0, E_b=4e5, E_f=1.2e8, t=0.1,
-               F=2e-5) -> float:
-    from fem import Box, History, Model, NeoHookean, box_mesh
-
-    if kind == "layer":
-        zs = np.concatenate([[0.0], np.linspace(t, H, 4)])
-        mesh = box_mesh(L, b, H, nx, 2, len(zs) - 1, z_breaks=zs)
-    else:
-        mesh = box_mesh(L, b, H, nx, 2, 4)
-    m = Model(mesh, NeoHookean(), E=E_b)
-    m.clamp("x0")
-    tip = mesh.node_sets["x1"]
-    m.force(tip, fz=F, history=History.ramp())
-    if kind == "layer":
-        m.add_region(Box(center_x=L / 2, half_x=L, center_z=t / 2, half_z=t / 2), E=E_f,
-                     blend="voigt")
-    else:
-        m.add_membrane(t / 2, t, E_f)
-    return float(m.solve_static([1.0]).u[-1][tip, 2].mean())
-
-
-def cantilever_theory(L=60.0, H=3.0, b=2.0, E_b=4e5, E_f=1.2e8, t=0.1, F=2e-5) -> float:
-    dEt = (E_f - E_b) * t
-    zbar = (E_b * H * H / 2 + dEt * t / 2) / (E_b * H + dEt)
-    EI = b * 1e-6 * (E_b * (H ** 3 / 12 + H * (H / 2 - zbar) ** 2) + dEt * (t / 2 - zbar) ** 2
-                     + (E_f - E_b) * t ** 3 / 12)
-    return F * L ** 3 / (3 * EI) + F * L / (5 / 6 * E_b / 3 * 1e-6 * b * H)
-
-
 def beam_pins(kind: str, mesh: tuple[int, int, int]) -> tuple[np.ndarray, float]:
     from data_synth.scenes import experiment_beam
     from data_synth.truth import problem_from_scene
@@ -76,12 +47,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="beam meshes up to 400 cells in x")
     a = ap.parse_args()
-    th = cantilever_theory()
+    from fem.membrane import film_cantilever_theory, film_cantilever_tip
+
+    th = film_cantilever_theory()
     err = {}
     print(f"cantilever: composite beam theory tip deflection {th:.5f} mm")
     for kind in ("membrane", "layer"):
         for nx in (20, 40, 80, 160):
-            e = 100 * (cantilever(kind, nx) / th - 1)
+            e = 100 * (film_cantilever_tip(kind, nx) / th - 1)
             err[kind, nx] = e
             print(f"  {kind:8s} {nx:4d} cells ({60 / nx:.3g} mm): {e:+.2f} % from theory")
     nxs = (100, 200, 400) if a.quick else (100, 200, 400, 800)

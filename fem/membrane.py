@@ -135,3 +135,47 @@ def embed_membrane(points: np.ndarray, cells: np.ndarray, z: float, thickness: f
     dA = np.repeat((0.25 * (x1 - x0) * (y1 - y0))[sel][:, None], 4, axis=1)
     return EmbeddedMembrane(sel, np.ascontiguousarray(G), dA, float(thickness), float(E),
                             float(z))
+
+
+def film_cantilever_tip(kind: str, nx: int, L: float = 60.0, H: float = 3.0, b: float = 2.0,
+                        E_b: float = 4e5, E_f: float = 1.2e8, t: float = 0.1,
+                        F: float = 2e-5) -> float:
+    """Verification case: tip deflection (mm) of an L x b x H mm cantilever (matrix E_b Pa,
+    clamped at x = 0) with a film (E_f Pa, t mm) on its bottom face under a tip load F N,
+    on ``nx`` cells along x; the film as ``"membrane"`` (embedded) or ``"layer"`` (its own
+    layer of cells, Voigt-mixed)."""
+    from fem.materials import NeoHookean
+    from fem.mesh import box_mesh
+    from fem.model import History, Model
+    from fem.regions import Box
+
+    if kind not in ("membrane", "layer"):
+        raise InputError(f"film kind {kind!r}: use 'membrane' or 'layer'")
+    if kind == "layer":
+        zs = np.concatenate([[0.0], np.linspace(t, H, 4)])
+        mesh = box_mesh(L, b, H, nx, 2, len(zs) - 1, z_breaks=zs)
+    else:
+        mesh = box_mesh(L, b, H, nx, 2, 4)
+    m = Model(mesh, NeoHookean(), E=E_b)
+    m.clamp("x0")
+    tip = mesh.node_sets["x1"]
+    m.force(tip, fz=F, history=History.ramp())
+    if kind == "layer":
+        m.add_region(Box(center_x=L / 2, half_x=L, center_z=t / 2, half_z=t / 2), E=E_f,
+                     blend="voigt")
+    else:
+        m.add_membrane(t / 2, t, E_f)
+    return float(m.solve_static([1.0]).u[-1][tip, 2].mean())
+
+
+def film_cantilever_theory(L: float = 60.0, H: float = 3.0, b: float = 2.0,
+                           E_b: float = 4e5, E_f: float = 1.2e8, t: float = 0.1,
+                           F: float = 2e-5) -> float:
+    """The same cantilever's tip deflection (mm) by composite beam theory: the transformed
+    section's bending (the film's excess modulus at its mid-height, its own t^3 term
+    included) plus Timoshenko shear of the matrix (kappa = 5/6)."""
+    dEt = (E_f - E_b) * t
+    zbar = (E_b * H * H / 2 + dEt * t / 2) / (E_b * H + dEt)  # neutral axis
+    EI = b * 1e-6 * (E_b * (H ** 3 / 12 + H * (H / 2 - zbar) ** 2) + dEt * (t / 2 - zbar) ** 2
+                     + (E_f - E_b) * t ** 3 / 12)  # N mm^2
+    return F * L ** 3 / (3 * EI) + F * L / (5 / 6 * E_b / 3 * 1e-6 * b * H)

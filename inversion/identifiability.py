@@ -584,6 +584,29 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
         space=space)
 
 
+def _shift_combinations(combinations: Sequence[Combination],
+                        estimates: dict[str, ParameterEstimate], dz: np.ndarray,
+                        systematic: float, move: bool) -> list[Combination]:
+    """The combinations with ``systematic`` times their share of the shift ``dz`` (search
+    coordinates) added to their sigma in quadrature, and their values moved by it when
+    ``move``; ``estimates`` (updated in place) keep quoting them in step."""
+    out = []
+    for c in combinations:
+        if len(c.coefficients) == len(dz):
+            d = float(np.dot(c.coefficients, dz))
+            v = (c.value * 10**d if c.log else c.value + d) if move else c.value
+            new_c = Combination(c.label, v, float(math.hypot(c.sigma_z, systematic * d)),
+                                c.log, c.unit, c.coefficients)
+            # the notes of the parameters it stands in for quote it: keep them in step
+            for n, e in estimates.items():
+                if c.text() in e.note:
+                    estimates[n] = ParameterEstimate(**{**e.to_dict(), "note": e.note.replace(
+                        c.text(), new_c.text())})
+            c = new_c
+        out.append(c)
+    return out
+
+
 def model_check(report: IdentifiabilityReport, space: Space, active: Sequence[int],
                 jacobian: np.ndarray, residuals: np.ndarray, residuals_check: np.ndarray,
                 label: str = "a finer model") -> IdentifiabilityReport:
@@ -629,19 +652,8 @@ def model_check(report: IdentifiabilityReport, space: Space, active: Sequence[in
             limited.append(n)
         estimates[n] = ParameterEstimate(**{**e.to_dict(), **new,
                                             "note": "; ".join(x for x in (e.note, note) if x)})
-    combos = []
-    for c in report.combinations:
-        if len(c.coefficients) == len(dz):
-            d = float(np.dot(c.coefficients, dz))
-            new_c = Combination(c.label, c.value, float(math.hypot(c.sigma_z, d)), c.log,
-                                c.unit, c.coefficients)
-            # the notes of the parameters it stands in for quote it: keep them in step
-            for n, e in estimates.items():
-                if c.text() in e.note:
-                    estimates[n] = ParameterEstimate(**{**e.to_dict(), "note": e.note.replace(
-                        c.text(), new_c.text())})
-            c = new_c
-        combos.append(c)
+    combos = _shift_combinations(report.combinations, estimates, dz, systematic=1.0,
+                                 move=False)
     note = (f"model check: {label} at the optimum gives chi2 {chi2_check:.4g} (this model "
             f"{report.chi2:.4g}); its shift of the optimum is counted in the sigmas")
     if limited:
@@ -723,19 +735,8 @@ def refine_on_check(report: IdentifiabilityReport, space: Space, active: Sequenc
             limited.append(n)
         estimates[n] = ParameterEstimate(**{**e.to_dict(), **new,
                                             "note": "; ".join(x for x in (e.note, note) if x)})
-    combos = []
-    for c in report.combinations:
-        if len(c.coefficients) == len(move):
-            d = float(np.dot(c.coefficients, move))
-            v = c.value * 10**d if c.log else c.value + d
-            new_c = Combination(c.label, v, float(math.hypot(c.sigma_z, remainder * d)), c.log,
-                                c.unit, c.coefficients)
-            for n, e in estimates.items():
-                if c.text() in e.note:
-                    estimates[n] = ParameterEstimate(**{**e.to_dict(), "note": e.note.replace(
-                        c.text(), new_c.text())})
-            c = new_c
-        combos.append(c)
+    combos = _shift_combinations(report.combinations, estimates, move, systematic=remainder,
+                                 move=True)
     note = (f"refined on {label}: chi2 there {' -> '.join(f'{x:.4g}' for x in chi2s)} "
             f"(this model {report.chi2:.4g}); values are {label}'s optimum")
     if limited:

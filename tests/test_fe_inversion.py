@@ -321,6 +321,17 @@ def test_invert_resume_of_a_finished_run_simulates_nothing_and_reports_the_same(
     assert again["parameters"]["E_a"]["value"] == cli_run["parameters"]["E_a"]["value"]
 
 
+def _resumed_copy(d, name: str) -> list[str]:
+    """The fixture's finished run copied to ``d / name``, and the invert arguments that
+    write there (add ``--resume`` to continue it)."""
+    import shutil
+
+    shutil.copytree(d / "inv", d / name)
+    args = _invert_args(d)
+    args[args.index("--out") + 1] = str(d / name)
+    return args
+
+
 def test_invert_check_mesh_auto_doubles_the_mesh_and_widens_the_sigmas(cli_case, cli_run,
                                                                        capsys):
     """``--check-mesh auto``: one simulation on the inversion's mesh with twice the cells
@@ -328,14 +339,11 @@ def test_invert_check_mesh_auto_doubles_the_mesh_and_widens_the_sigmas(cli_case,
     12 x 4 x 2 model's own (noise-free), so the finer mesh's shift is all the sigma there
     is: the sigmas grow, the values stay."""
     import json
-    import shutil
 
     from softscope.cli import main
 
     d = cli_case[0]
-    shutil.copytree(d / "inv", d / "inv_chk")
-    args = _invert_args(d)
-    args[args.index("--out") + 1] = str(d / "inv_chk")
+    args = _resumed_copy(d, "inv_chk")
     assert main(args + ["--resume", "--check-mesh", "auto"]) == 0
     doc = json.loads((d / "inv_chk" / "result.json").read_text())
     assert doc["model"]["check_mesh"] == [2 * n for n in CLI_MESH]
@@ -353,14 +361,11 @@ def test_invert_refine_mesh_reports_the_finer_meshs_optimum(cli_case, cli_run, c
     """``--refine-mesh auto``: the result moves onto the doubled mesh's optimum (Gauss-Newton
     steps there); the fit's own values stay in ``fit_value``."""
     import json
-    import shutil
 
     from softscope.cli import main
 
     d = cli_case[0]
-    shutil.copytree(d / "inv", d / "inv_ref")
-    args = _invert_args(d)
-    args[args.index("--out") + 1] = str(d / "inv_ref")
+    args = _resumed_copy(d, "inv_ref")
     assert main(args + ["--resume", "--refine-mesh", "auto"]) == 0
     doc = json.loads((d / "inv_ref" / "result.json").read_text())
     assert doc["model"]["check_mesh"] == [2 * n for n in CLI_MESH]

@@ -100,38 +100,14 @@ def test_membrane_input_errors_are_clear():
         embed_membrane(bent, mesh.cells, 0.5, 0.1, 1e8)
 
 
-def _cantilever_tip(kind: str, nx: int, L=60.0, H=3.0, b=2.0, E_b=4e5, E_f=1.2e8, t=0.1,
-                    F=2e-5):
-    from fem import Box
-
-    if kind == "layer":
-        zs = np.concatenate([[0.0], np.linspace(t, H, 4)])
-        mesh = box_mesh(L, b, H, nx, 2, len(zs) - 1, z_breaks=zs)
-    else:
-        mesh = box_mesh(L, b, H, nx, 2, 4)
-    m = Model(mesh, NeoHookean(), E=E_b)
-    m.clamp("x0")
-    tip = mesh.node_sets["x1"]
-    m.force(tip, fz=F, history=History.ramp())
-    if kind == "layer":
-        m.add_region(Box(center_x=L / 2, half_x=L, center_z=t / 2, half_z=t / 2), E=E_f,
-                     blend="voigt")
-    else:
-        m.add_membrane(t / 2, t, E_f)
-    return m.solve_static([1.0]).u[-1][tip, 2].mean()
-
-
 def test_film_coated_cantilever_matches_composite_beam_theory_without_locking():
     """A 60 x 2 x 3 mm cantilever with a 0.1 mm film 300 x stiffer on its bottom, a small
     tip load: the transformed-section (composite Euler-Bernoulli) deflection plus
     Timoshenko shear. The membrane model is within 2 % on 0.75 mm cells; the same film
     as a layer of 0.1 mm hex8 cells on 1.5 mm cells locks (deflects 21 % too little)."""
-    L, H, b, E_b, E_f, t, F = 60.0, 3.0, 2.0, 4e5, 1.2e8, 0.1, 2e-5
-    dEt = (E_f - E_b) * t
-    zbar = (E_b * H * H / 2 + dEt * t / 2) / (E_b * H + dEt)  # neutral axis
-    EI = b * 1e-6 * (E_b * (H ** 3 / 12 + H * (H / 2 - zbar) ** 2) + dEt * (t / 2 - zbar) ** 2
-                     + (E_f - E_b) * t ** 3 / 12)  # N mm^2
-    theory = F * L ** 3 / (3 * EI) + F * L / (5 / 6 * E_b / 3 * 1e-6 * b * H)
-    assert _cantilever_tip("membrane", 80) / theory == pytest.approx(1.0, abs=0.02)
-    assert _cantilever_tip("membrane", 40) / theory == pytest.approx(1.0, abs=0.04)
-    assert _cantilever_tip("layer", 40) / theory < 0.85
+    from fem.membrane import film_cantilever_theory, film_cantilever_tip as tip
+
+    theory = film_cantilever_theory()
+    assert tip("membrane", 80) / theory == pytest.approx(1.0, abs=0.02)
+    assert tip("membrane", 40) / theory == pytest.approx(1.0, abs=0.04)
+    assert tip("layer", 40) / theory < 0.85
