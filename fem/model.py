@@ -508,12 +508,12 @@ class Model:
             fm, Km, jm = m.evaluate(u_e[m.cells], m.shear_excess(self.E_cells), want_K)
             if not jm > 0:
                 raise _StepFailed("membrane folded (area ratio <= 0)")
-            np.add.at(fe, m.cells, fm)
+            fe[m.cells] += fm  # a membrane's cells are distinct (embed_membrane)
             if want_K:
                 idx = pat.index.reshape(Cn, 576)[m.cells].ravel()
                 kernels.scatter_add(np.ascontiguousarray(Km).ravel(), idx, data)
                 if Ke.shape[0] == Cn:
-                    np.add.at(Ke, m.cells, Km)
+                    Ke[m.cells] += Km
         r = np.zeros(pat.ndof)
         kernels.scatter_vec(fe, pat.dofs, r)
         return r, (data if want_K else None), new_state, Ke, aux
