@@ -103,6 +103,13 @@ class BeamProblem:
     soft as an empty one), which biases fitted ends by up to a cell; a mesh that follows
     them has no such bias. Each parameter set then has its own mesh (its set-up costs a
     little per simulation).
+    ``grading``: 0 = uniform cells along x; > 0 = cells about ``1 + grading`` times smaller
+    at the supports' edges, the x breaks and the inclusion's ends (where the strain changes
+    fast: a clamp's edge, a pusher's edge, a stiff film's end), growing back over
+    ``GRADING_SCALE`` thicknesses (:func:`graded_planes`), with as many cells in all. With
+    an inclusion the mesh follows its ends (as ``follow_inclusion``). On the experiment
+    beam 100 x 8 x 3 cells graded 3 are as close to a 200 x 16 x 6 model as 200 x 8 x 3
+    uniform ones, at the cost of 100 (docs/fe_inversion.md, "Graded meshes").
     """
 
     length: float
@@ -125,6 +132,7 @@ class BeamProblem:
     gravity_steps: int = 4
     tol: float = 1e-8
     follow_inclusion: bool = False
+    grading: float = 0.0
 
     def __post_init__(self) -> None:
         for k in ("length", "width", "thickness"):
@@ -157,6 +165,11 @@ class BeamProblem:
         if self.inclusion not in (None, "box", "membrane"):
             raise InputError(f"unknown inclusion kind {self.inclusion!r}: use 'box' or "
                              "'membrane'")
+        g = self.grading
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not np.isfinite(g) \
+                or g < 0:
+            raise InputError(f"mesh grading must be a number >= 0 (0: uniform cells), got "
+                             f"{g!r}")
 
     def with_defaults(self, **kw: float) -> "BeamProblem":
         d = dict(self.defaults)
@@ -189,6 +202,34 @@ def _planes(n: int, length: float, breaks: Sequence[float]) -> np.ndarray:
         else:
             xs.append(b)
     return np.unique(np.asarray(xs))
+
+
+#: the length over which a graded mesh's cells grow back, in beam thicknesses
+GRADING_SCALE = 0.7
+
+
+def graded_planes(n: int, length: float, points: Sequence[float], strength: float,
+                  scale: float) -> np.ndarray:
+    """n + 1 node planes on [0, length] whose cell size follows the density
+    ``1 + strength * sum_k exp(-|x - points_k| / scale)``: cells about ``1 + strength``
+    times smaller at each point (a clamp's edge, a pusher's edge, an inclusion's end, where
+    the strain changes fast), growing back over a few ``scale``. The planes move
+    continuously with the points (a fitted inclusion end moves its mesh smoothly)."""
+    if n < 1 or not length > 0:
+        raise InputError(f"graded planes need n >= 1 cells and a length > 0, got {n}, "
+                         f"{length}")
+    if not (np.isfinite(strength) and strength >= 0):
+        raise InputError(f"mesh grading must be a number >= 0, got {strength}")
+    if not scale > 0:
+        raise InputError(f"mesh grading scale must be > 0 mm, got {scale}")
+    x = np.linspace(0.0, length, 64 * n + 1)
+    rho = np.ones_like(x)
+    for c in points:
+        rho += strength * np.exp(-np.abs(x - float(c)) / scale)
+    cdf = np.concatenate([[0.0], np.cumsum(0.5 * (rho[1:] + rho[:-1]) * np.diff(x))])
+    xs = np.interp(np.linspace(0.0, cdf[-1], n + 1), cdf, x)
+    xs[0], xs[-1] = 0.0, length
+    return xs
 
 
 def _lift_curve(p: "BeamProblem"):
@@ -274,7 +315,7 @@ class ForwardModel:
 
     def _mesh_key(self, params: Mapping[str, float] | None) -> tuple[float, ...]:
         p = self.problem
-        if not p.follow_inclusion:
+        if not (p.follow_inclusion or (p.grading > 0 and p.inclusion is not None)):
             return ()
         full = self.parameters(params)
         c, w = full["C_x"], max(full["W_x"], 0.0)
@@ -291,7 +332,14 @@ class ForwardModel:
             p = self.problem
             nx, ny, nz = p.mesh
             xb = [b for s in p.supports for b in (s.x_min, s.x_max)] + list(p.x_breaks)
-            xs = _planes(nx, p.length, xb)
+            if p.grading > 0:
+                at = [b for b in list(xb) + list(key)
+                      if 1e-9 * p.length < b < p.length * (1 - 1e-9)]
+                # the nearest plane moves onto each break (the cells there are small)
+                xs = _follow(graded_planes(nx, p.length, at, p.grading,
+                                           GRADING_SCALE * p.thickness), xb, ())
+            else:
+                xs = _planes(nx, p.length, xb)
             if key:
                 xs = _follow(xs, key, xb)
             zs = _planes(nz, p.thickness, p.z_breaks)

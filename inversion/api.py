@@ -182,6 +182,7 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
              rel_step: float = 1e-6, callback: Callable[[Progress], None] | None = None,
              check: Callable[[Mapping[str, Any]], Any] | None = None,
              check_label: str = "the check model", check_steps: int = 0,
+             journal_meta: Mapping[str, Any] | None = None,
              **optimizer_options: Any) -> InversionResult:
     """Fit ``space``'s parameters of ``simulate`` to ``observations``.
 
@@ -270,7 +271,8 @@ def optimize(simulate: Callable[[Mapping[str, Any]], Any], space: Space,
 
     opt = BayesOptimizer(space, acquisition=acquisition, batch_size=batch_size,
                          n_initial=n_initial, seed=seed, journal=journal,
-                         meta={"observations": obs.fingerprint()}, **optimizer_options)
+                         meta={"observations": obs.fingerprint(), **(journal_meta or {})},
+                         **optimizer_options)
     # a small budget still completes the initial design; the later phases take what is left
     n_bo = min(max(n_bo, opt.n_initial), budget)
     feasible = space.feasible if space.constraints else None

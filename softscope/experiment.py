@@ -288,6 +288,9 @@ class Inversion(_Strict):
     mesh: Annotated[list[Annotated[int, Field(ge=1)]],
                     Field(min_length=3, max_length=3)] | None = None
     levels: Annotated[int, Field(ge=0)] = 32
+    #: cells along x graded towards the supports' edges and the inclusion's ends: about
+    #: 1 + grading times smaller there (0: uniform; see fem.forward.BeamProblem)
+    grading: Annotated[float, Field(ge=0, le=50)] = 0.0
 
 
 class Diagnosis(_Strict):
@@ -586,13 +589,15 @@ class Experiment(_Strict):
         return ("box", {}, []) if "E_a" in names else (None, {}, [])
 
     def to_problem(self, mesh: tuple[int, int, int] | None = None, levels: int = 32,
-                   defaults: dict[str, float] | None = None):
+                   defaults: dict[str, float] | None = None, grading: float | None = None):
         """The FE problem of the experiment.
 
         Parameters
         ----------
         mesh : (nx, ny, nz) hex cells, default :func:`default_mesh`.
         levels : lift levels solved (rate-independent models interpolate between them).
+        grading : cells along x graded towards the supports' edges and the inclusion's
+            ends (``BeamProblem.grading``; default: the file's ``[inversion] grading``).
         defaults : extra parameter values (override ``[[known]]``, the inclusion geometry,
             the unknowns' starting values, nu from the material).
 
@@ -642,6 +647,7 @@ class Experiment(_Strict):
             pins=tuple(tuple(map(float, p)) for p in self.pins_X),
             material=self.material.fem_name, inclusion=kind, force_from=lifted, defaults=d,
             z_breaks=tuple(zb), levels=levels,
+            grading=float(self.inversion.grading if grading is None else grading),
             # unknown inclusion ends along x: the mesh follows them (see BeamProblem)
             follow_inclusion=kind is not None and bool(
                 {"C_x", "W_x"} & {u.canonical for u in self.unknowns}))

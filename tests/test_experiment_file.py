@@ -78,6 +78,17 @@ def test_unknown_membrane_ends_make_the_mesh_follow_them(written):
     assert parse_experiment(doc, "exp.toml").to_problem(mesh=(10, 2, 2)).follow_inclusion
 
 
+def test_inversion_grading_reaches_the_fe_problem(written):
+    doc = _doc(written, "experiment-beam")
+    assert parse_experiment(doc, "exp.toml").to_problem(mesh=(10, 2, 2)).grading == 0.0
+    doc.setdefault("inversion", {})["grading"] = 3
+    exp = parse_experiment(doc, "exp.toml")
+    assert exp.to_problem(mesh=(10, 2, 2)).grading == 3.0
+    assert exp.to_problem(mesh=(10, 2, 2), grading=0).grading == 0.0   # the CLI's override
+    doc["inversion"]["grading"] = -1
+    _fails(doc, "inversion.grading:", "greater than or equal to 0")
+
+
 def _doc(written, name="paper-beam"):
     return tomllib.loads(written[name][1].read_text())
 

@@ -379,6 +379,27 @@ def test_invert_refine_mesh_reports_the_finer_meshs_optimum(cli_case, cli_run, c
     assert "give --check-mesh or --refine-mesh, not both" in capsys.readouterr().err
 
 
+def test_invert_grading_is_recorded_and_a_resume_must_keep_the_model(cli_case, cli_run,
+                                                                    capsys):
+    """``--grading``: in result.json's model; a resume with another mesh grading (another
+    model than the journal's trials) is refused, as is a bad value."""
+    import json
+
+    from softscope.cli import main
+
+    d = cli_case[0]
+    assert cli_run["model"]["grading"] == 0.0
+    args = _resumed_copy(d, "inv_grad")
+    assert main(args + ["--resume", "--grading", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "was written by a different run: field 'model'" in err, err
+    assert main(args + ["--resume"]) == 0
+    assert json.loads((d / "inv_grad" / "result.json").read_text())["model"]["grading"] == 0
+    for bad in ("-1", "nan"):
+        assert main(args + ["--resume", "--grading", bad]) == 2
+        assert "--grading must be a number in [0, 50]" in capsys.readouterr().err
+
+
 def test_invert_command_input_errors_name_the_file_and_line(cli_case, tmp_path, capsys):
     from softscope.cli import main
 

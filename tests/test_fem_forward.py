@@ -127,3 +127,51 @@ def test_a_lift_that_starts_below_rest_is_marched_to():
     mid = int(np.argmin(np.abs(np.asarray(fm.problem.pins)[:, 0] - 50.0)))
     assert abs(low[0, mid, 2] - (base[0, mid, 2] - 0.03)) < 0.005
     assert abs(low[-1, mid, 2] - (base[-1, mid, 2] - 0.03)) < 0.01
+
+
+def test_graded_planes_are_finer_at_the_points_and_move_with_them():
+    from fem.forward import graded_planes
+
+    xs = graded_planes(50, 100.0, (10.0, 30.0, 70.0, 90.0), 3.0, 2.1)
+    assert len(xs) == 51 and xs[0] == 0.0 and xs[-1] == 100.0 and np.all(np.diff(xs) > 0)
+    h = np.diff(xs)
+    mid = 0.5 * (xs[1:] + xs[:-1])
+    at = h[np.argmin(np.abs(mid - 30.0))]
+    far = h[np.argmin(np.abs(mid - 50.0))]
+    assert far > 3.0 * at                             # ~ (1 + 3) times finer at a point
+    # a point moved a little moves the planes a little (a fitted end moves its mesh smoothly)
+    ys = graded_planes(50, 100.0, (10.0, 30.01, 70.0, 90.0), 3.0, 2.1)
+    assert 0 < np.abs(ys - xs).max() < 0.02
+    np.testing.assert_allclose(graded_planes(10, 5.0, (), 3.0, 1.0), np.linspace(0, 5, 11))
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(InputError, match="grading"):
+            graded_planes(10, 5.0, (), bad, 1.0)
+
+
+def test_a_graded_mesh_is_closer_to_a_fine_one_at_the_same_cost():
+    """A membrane beam clamped at both ends and pushed up in the middle: the strain changes
+    fast at the clamps' and the pusher's edges and at the film's ends. 100 cells graded there
+    are closer to a fine uniform model than 100 uniform cells whose planes also follow the
+    film's ends (as close as 200 of them); the number of cells, the support planes and the
+    ends on planes are kept. (The fine model has the same 2 x 2 cells across: this compares
+    along x only.)"""
+    base = dataclasses.replace(_experiment_problem(levels=6), inclusion="membrane",
+                               z_breaks=(), mesh=(100, 2, 2),
+                               defaults={"E_b": 4e5, "E_a": 1.2e8, "C_x": 50.3, "W_x": 19.6,
+                                         "C_z": 0.05, "W_z": 0.05})
+    fine = ForwardModel(dataclasses.replace(base, mesh=(400, 2, 2))).predict()
+    uniform = ForwardModel(dataclasses.replace(base, follow_inclusion=True)).predict()
+    gm = ForwardModel(dataclasses.replace(base, grading=3.0))
+    graded = gm.predict()
+    xs = np.unique(gm.mesh().points[:, 0])
+    assert len(xs) == 101                             # planes moved onto the breaks
+    for x in (10.0, 47.0, 53.0, 90.0, 30.7, 69.9):
+        assert np.isclose(xs, x).any(), x
+    h = np.diff(xs)
+    assert h.min() < 0.5 and h.max() > 1.2            # finer at the breaks, coarser between
+    err_u = np.sqrt(np.mean((uniform["pins"] - fine["pins"]) ** 2))
+    err_g = np.sqrt(np.mean((graded["pins"] - fine["pins"]) ** 2))
+    # measured: 0.0083 against 0.0132 mm rms (200 uniform cells: 0.0089)
+    assert err_g < 0.75 * err_u, (err_g, err_u)
+    with pytest.raises(InputError, match="grading"):
+        dataclasses.replace(base, grading=-1.0)

@@ -442,7 +442,13 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     model_doc = fit_doc.get("model", {}) if isinstance(fit_doc.get("model"), dict) else {}
     mesh = tuple(model_doc.get("mesh") or ()) or None
     levels = int(model_doc.get("levels") or 32)
-    problem = exp.to_problem(mesh=mesh, levels=levels)
+    # the fit's own mesh grading (result.json of an older run: the file's)
+    grading = model_doc.get("grading")
+    if grading is not None and (isinstance(grading, bool)
+                                or not isinstance(grading, (int, float))):
+        raise InputError(f"{fit}: model.grading must be a number, got {grading!r}")
+    problem = exp.to_problem(mesh=mesh, levels=levels,
+                             grading=None if grading is None else float(grading))
     fm_meshes = _fine_meshes(fine_mesh, problem.mesh)
     import dataclasses
 

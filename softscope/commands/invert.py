@@ -257,6 +257,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "Gauss-Newton steps there with the fit's Jacobian, one simulation on "
                    "the finer mesh each; the values reported are the finer mesh's, and a "
                    "third of the move counts in the sigmas. 'auto' as for --check-mesh")
+    p.add_argument("--grading", type=float, metavar="A",
+                   help="grade the cells along x: about 1 + A times smaller at the "
+                   "supports' edges and the inclusion's ends, as many in all (default: "
+                   "[inversion] grading, else 0 = uniform; 3 makes 100 cells along the "
+                   "experiment beam about as close to a converged model as 200 uniform)")
     p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
                    help="how a cell partly inside the inclusion mixes the two moduli "
                    "(default: the FE model's, geometric)")
@@ -450,7 +455,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            blend: str | None = None,
            check_mesh: tuple[int, int, int] | str | None = None,
            frame: str = "auto",
-           refine_mesh: tuple[int, int, int] | str | None = None) -> dict[str, Any]:
+           refine_mesh: tuple[int, int, int] | str | None = None,
+           grading: float | None = None) -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
@@ -472,6 +478,9 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         raise InputError(f"--workers must be >= 1, got {workers}")
     if levels < 0:
         raise InputError(f"--levels must be >= 0, got {levels}")
+    if grading is not None and not (np.isfinite(grading) and 0 <= grading <= 50):
+        raise InputError(f"--grading must be a number in [0, 50] (0: uniform cells), got "
+                         f"{grading}")
     exp_path, obs_path = Path(experiment), Path(observed)
     exp = load_experiment(exp_path)
     y, s = read_trajectories(obs_path, exp, sigma_mm)
@@ -500,7 +509,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     if resume and not journal.exists():
         raise InputError(f"--resume: no journal {journal} to resume")
     out.mkdir(parents=True, exist_ok=True)
-    problem = exp.to_problem(mesh=mesh, levels=levels)
+    problem = exp.to_problem(mesh=mesh, levels=levels, grading=grading)
     if blend is not None:
         import dataclasses
 
@@ -528,7 +537,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
             raise InputError(f"{flag} {check_mesh!r}: expected NX,NY,NZ or 'auto'")
         check_mesh = tuple(2 * int(n) for n in problem.mesh)    # type: ignore[assignment]
     if check_mesh is not None:
-        cp = exp.to_problem(mesh=check_mesh, levels=levels)
+        cp = exp.to_problem(mesh=check_mesh, levels=levels, grading=problem.grading)
         if cp.mesh == problem.mesh:
             raise InputError(f"{flag} {','.join(map(str, check_mesh))} is the "
                              "inversion's own mesh: give a finer one")
@@ -548,7 +557,12 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                    journal=str(journal), seed=seed, callback=progress, check=check,
                    check_label=None if check is None else
                    f"the {'x'.join(map(str, check.problem.mesh))} mesh",
-                   check_steps=check_steps)
+                   check_steps=check_steps,
+                   # a resumed run must simulate the same model as the journal's trials
+                   journal_meta={"model": {
+                       "mesh": list(problem.mesh), "levels": levels,
+                       "grading": problem.grading, "blend": problem.blend,
+                       "material": problem.material, "inclusion": problem.inclusion}})
     wall = time.time() - t0
     frame_doc = {"rule": rule, "why": rule_why, "actuator_x_mm": act_x}
     if isinstance(model, TrackedFrameModel):
@@ -589,7 +603,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                    "n_observed": obs.n_observed, "n_missing": obs.n_missing},
         "model": {"mesh": list(problem.mesh), "levels": levels,
                   "material": problem.material, "inclusion": problem.inclusion,
-                  "blend": problem.blend,
+                  "blend": problem.blend, "grading": problem.grading,
                   "check_mesh": None if check is None else list(check.problem.mesh),
                   "refined_on_check_mesh": bool(check_steps),
                   "frame": frame_doc, "pin_height_mm": float(exp.pins.height_mm or 0.0),
@@ -647,7 +661,8 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
                      progress=on_progress, blend=args.blend,
                      check_mesh=_mesh(args.check_mesh, "--check-mesh", auto=True),
                      frame=args.frame,
-                     refine_mesh=_mesh(args.refine_mesh, "--refine-mesh", auto=True))
+                     refine_mesh=_mesh(args.refine_mesh, "--refine-mesh", auto=True),
+                     grading=args.grading)
     finally:
         bar.close()
     text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
