@@ -9,15 +9,19 @@ for cells graded ``A`` along x, ``fem.forward.BeamProblem.grading``) it prints:
   difference (N) from the reference mesh;
 * the linearised bias of a fit on that mesh to the reference's pins and force:
   ``(J^T W J)^-1 J^T W (y_ref - y_mesh)`` for (E_b, E_a, C_x, W_x, C_z) with the finite-
-  difference Jacobian of the first mesh, weights of a tracked recording (0.0126 mm a pin
-  coordinate, 0.02 N the load cell). E_a's bias is E_a*W_z's (the film's W_z is fixed).
+  difference Jacobian of the first mesh and the weights of a tracked recording: ``tracker``
+  (default), the median sigmas ``softscope track`` reported on the six-parameter
+  recording, (0.005, 0.027, 0.022) mm along (x, y, z); ``uniform``, 0.0126 mm on every
+  coordinate; 0.02 N the load cell. E_a's bias is E_a*W_z's (the film's W_z is fixed).
+  It leaves out the frame registration the inversion profiles: a yardstick of the model
+  error, not a forecast of a run.
 
     python benchmarks/mesh_convergence.py [--reference 400,20,8] [--cache DIR]
-        [--meshes 100,8,3 100,8,3:g3 ...]
+        [--weights tracker|uniform] [--meshes 100,8,3 100,8,3:g3 ...]
 
 Solutions are cached in ``--cache`` (the 400 x 20 x 8 reference takes ~30 min CPU).
-Last line: ``mesh_convergence: reference=<mesh> default_rms_um=<100,8,3> graded_rms_um=
-<100,8,3:g3> default_bias_Ea_pct=<..> graded_bias_Ea_pct=<..>``.
+Last line: ``mesh_convergence: reference=<mesh> weights=<w> default_rms_um=<100,8,3>
+graded_rms_um=<100,8,3:g3> default_bias_Ea_pct=<..> graded_bias_Ea_pct=<..>``.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-SIGMA_PIN_MM = 0.0126
+SIGMA_PIN_MM = {"tracker": (0.005, 0.027, 0.022), "uniform": (0.0126,) * 3}
 SIGMA_FORCE_N = 0.02
 #: Jacobian columns: parameter, log step or linear step
 STEPS = (("E_b", "log", 0.01), ("E_a", "log", 0.05), ("C_x", "lin", 0.1),
@@ -86,6 +90,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--reference", default="400,20,8")
     ap.add_argument("--cache", default="mesh_convergence_cache")
+    ap.add_argument("--weights", choices=tuple(SIGMA_PIN_MM), default="tracker")
     ap.add_argument("--meshes", nargs="+", default=[
         "100,8,3", "100,8,3:g3", "200,8,3", "100,16,4:g3", "100,16,6:g3", "200,16,6",
         "400,10,4"])
@@ -98,9 +103,10 @@ def main() -> None:
     ref = solve(a.reference, cache)
     J = jacobian(a.meshes[0], cache)
     n_pins = ref.size - 45
-    w = np.r_[np.full(n_pins, 1 / SIGMA_PIN_MM), np.full(ref.size - n_pins, 1 / SIGMA_FORCE_N)]
-    print(f"reference {a.reference}; Jacobian on {a.meshes[0]}; weights {SIGMA_PIN_MM} mm, "
-          f"{SIGMA_FORCE_N} N")
+    sig = np.asarray(SIGMA_PIN_MM[a.weights])
+    w = np.r_[np.tile(1 / sig, n_pins // 3), np.full(ref.size - n_pins, 1 / SIGMA_FORCE_N)]
+    print(f"reference {a.reference}; Jacobian on {a.meshes[0]}; weights ({a.weights}) "
+          f"{tuple(sig.tolist())} mm, {SIGMA_FORCE_N} N")
     rows = {}
     for text in a.meshes:
         r = ref - solve(text, cache)
@@ -112,8 +118,9 @@ def main() -> None:
                         for (n, k, _), v in zip(STEPS, d))
         print(f"  {text:>12}: pins {rms:5.1f} um rms, force {fmax:.3f} N | bias {bias}")
     dflt, grad = rows.get("100,8,3", (np.nan,) * 2), rows.get("100,8,3:g3", (np.nan,) * 2)
-    print(f"mesh_convergence: reference={a.reference} default_rms_um={dflt[0]:.1f} "
-          f"graded_rms_um={grad[0]:.1f} default_bias_Ea_pct={dflt[1]:+.1f} "
+    print(f"mesh_convergence: reference={a.reference} weights={a.weights} "
+          f"default_rms_um={dflt[0]:.1f} graded_rms_um={grad[0]:.1f} "
+          f"default_bias_Ea_pct={dflt[1]:+.1f} "
           f"graded_bias_Ea_pct={grad[1]:+.1f}")
 
 
