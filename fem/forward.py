@@ -108,8 +108,8 @@ class BeamProblem:
     fast: a clamp's edge, a pusher's edge, a stiff film's end), growing back over
     ``GRADING_SCALE`` thicknesses (:func:`graded_planes`), with as many cells in all. With
     an inclusion the mesh follows its ends (as ``follow_inclusion``). On the experiment
-    beam 100 x 8 x 3 cells graded 3 are as close to a 200 x 16 x 6 model as 200 x 8 x 3
-    uniform ones, at the cost of 100 (docs/fe_inversion.md, "Graded meshes").
+    beam 100 x 8 x 3 cells graded 3 are 2.5 um rms from 400 x 8 x 3 uniform ones, as
+    close as 200 x 8 x 3 uniform, at the cost of 100 (benchmarks/mesh_convergence.py).
     """
 
     length: float

@@ -261,7 +261,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="grade the cells along x: about 1 + A times smaller at the "
                    "supports' edges and the inclusion's ends, as many in all (default: "
                    "[inversion] grading, else 0 = uniform; 3 makes 100 cells along the "
-                   "experiment beam about as close to a converged model as 200 uniform)")
+                   "experiment beam about as close to a model converged along x as 200 "
+                   "uniform ones)")
     p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
                    help="how a cell partly inside the inclusion mixes the two moduli "
                    "(default: the FE model's, geometric)")
