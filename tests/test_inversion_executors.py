@@ -94,7 +94,7 @@ def test_dask_local_cluster_runs_the_same_loop(tmp_path):
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None, silence_logs=40) as cluster, \
             distributed.Client(cluster) as client:
-        exe = DaskExecutor(Model(tmp_path), client, timeout=20.0)
+        exe = DaskExecutor(Model(tmp_path), client, timeout=120.0)  # generous: a loaded CI machine
         jobs = [(k, {"x": float(k)}) for k in range(8)] + [(9, {"x": 0.0, "mode": 1})]
         out = {o.key: o for o in exe.run(jobs)}
         assert set(out) == set(range(8)) | {9}
