@@ -103,9 +103,11 @@ def test_dask_local_cluster_runs_the_same_loop(tmp_path):
         assert "mesh inverted" in out[9].error
         workers = {o.worker for o in out.values()}
         assert all(w.startswith("tcp://") for w in workers)
-        # the model was scattered once: one setup per worker that used it, not per task
+        # the model was scattered once, not sent with every task: set up about once per
+        # worker (under heavy load Dask may hand a worker the scattered model again, as
+        # seen once with 55 % CPU steal: 3 set-ups on 2 workers), never once per task
         pids = setups(tmp_path)
-        assert 1 <= len(pids) <= 2 and len(pids) == len(set(pids))
+        assert 1 <= len(set(pids)) <= 2 and len(pids) <= len(jobs) // 2, pids
         # and optimize() accepts the client unchanged
         from inversion import optimize
         from inversion.problems import Rosenbrock
