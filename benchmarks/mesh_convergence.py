@@ -2,8 +2,9 @@
 
 The experiment beam (data_synth's default scene: 100 x 25 x 3 mm, both ends clamped, a
 pusher lifts the centre 30 mm, a 0.1 mm film E_a = 1.2e8 Pa under x in [30, 70]) at the
-truth's parameters, 45 frames at 15 fps. For each mesh (``NX,NY,NZ`` or ``NX,NY,NZ:gA``
-for cells graded ``A`` along x, ``fem.forward.BeamProblem.grading``) it prints:
+truth's parameters, 45 frames at 15 fps. For each mesh (``NX,NY,NZ``, with ``:gA`` for
+cells graded ``A`` along x, ``fem.forward.BeamProblem.grading``, and ``:i`` for the hex8i
+element, ``BeamProblem.element``) it prints:
 
 * the pins' rms distance (um, over frames, pins and axes) and the force's largest
   difference (N) from the reference mesh;
@@ -17,11 +18,12 @@ for cells graded ``A`` along x, ``fem.forward.BeamProblem.grading``) it prints:
   error, not a forecast of a run.
 
     python benchmarks/mesh_convergence.py [--reference 400,20,8] [--cache DIR]
-        [--weights tracker|uniform] [--meshes 100,8,3 100,8,3:g3 ...]
+        [--weights tracker|uniform] [--meshes 100,8,3 100,8,3:g3 100,8,3:g3:i ...]
 
 Solutions are cached in ``--cache`` (the 400 x 20 x 8 reference takes ~30 min CPU).
 Last line: ``mesh_convergence: reference=<mesh> weights=<w> default_rms_um=<100,8,3>
-graded_rms_um=<100,8,3:g3> default_bias_Ea_pct=<..> graded_bias_Ea_pct=<..>``.
+graded_rms_um=<100,8,3:g3> hex8i_rms_um=<100,8,3:g3:i> default_bias_Ea_pct=<..>
+graded_bias_Ea_pct=<..> hex8i_bias_Ea_pct=<..>``.
 """
 
 from __future__ import annotations
@@ -45,12 +47,24 @@ STEPS = (("E_b", "log", 0.01), ("E_a", "log", 0.05), ("C_x", "lin", 0.1),
          ("W_x", "lin", 0.1), ("C_z", "lin", 0.05))
 
 
-def parse_mesh(text: str) -> tuple[tuple[int, int, int], float]:
-    cells, _, grade = text.partition(":g")
-    mesh = tuple(int(v) for v in cells.split(","))
+def parse_mesh(text: str) -> tuple[tuple[int, int, int], float, str]:
+    """``NX,NY,NZ`` with optional suffixes ``:gA`` (grading A) and ``:i`` (hex8i)."""
+    cells, *opts = text.split(":")
+    grade, element = 0.0, "hex8"
+    try:
+        mesh = tuple(int(v) for v in cells.split(","))
+        for o in opts:
+            if o == "i":
+                element = "hex8i"
+            elif o.startswith("g"):
+                grade = float(o[1:])
+            else:
+                raise ValueError(o)
+    except ValueError:
+        mesh = ()
     if len(mesh) != 3 or min(mesh) < 1:
-        raise SystemExit(f"mesh {text!r}: expected NX,NY,NZ or NX,NY,NZ:gA")
-    return mesh, float(grade) if grade else 0.0  # type: ignore[return-value]
+        raise SystemExit(f"mesh {text!r}: expected NX,NY,NZ[:gA][:i]")
+    return mesh, grade, element  # type: ignore[return-value]
 
 
 def model(text: str):
@@ -58,9 +72,10 @@ def model(text: str):
     from data_synth.truth import problem_from_scene
     from fem.forward import ForwardModel
 
-    mesh, grade = parse_mesh(text)
+    mesh, grade, element = parse_mesh(text)
     scene = scene_from_name("experiment-beam", {"fps": 15})
-    return ForwardModel(dataclasses.replace(problem_from_scene(scene, mesh), grading=grade))
+    return ForwardModel(dataclasses.replace(problem_from_scene(scene, mesh), grading=grade,
+                                            element=element))
 
 
 def solve(text: str, cache: Path, params: dict | None = None, tag: str = "") -> np.ndarray:
@@ -92,8 +107,8 @@ def main() -> None:
     ap.add_argument("--cache", default="mesh_convergence_cache")
     ap.add_argument("--weights", choices=tuple(SIGMA_PIN_MM), default="tracker")
     ap.add_argument("--meshes", nargs="+", default=[
-        "100,8,3", "100,8,3:g3", "200,8,3", "100,16,4:g3", "100,16,6:g3", "200,16,6",
-        "400,10,4"])
+        "100,8,3", "100,8,3:g3", "100,8,3:g3:i", "100,8,3:i", "200,8,3", "100,16,6:g3",
+        "100,16,6:g3:i", "200,16,6"])
     a = ap.parse_args()
     cache = Path(a.cache)
     cache.mkdir(parents=True, exist_ok=True)
@@ -117,11 +132,12 @@ def main() -> None:
         bias = " ".join(f"{n} {100 * v:+.2f} %" if k == "log" else f"{n} {v:+.3f} mm"
                         for (n, k, _), v in zip(STEPS, d))
         print(f"  {text:>12}: pins {rms:5.1f} um rms, force {fmax:.3f} N | bias {bias}")
-    dflt, grad = rows.get("100,8,3", (np.nan,) * 2), rows.get("100,8,3:g3", (np.nan,) * 2)
+    dflt, grad, im = (rows.get(k, (np.nan,) * 2) for k in ("100,8,3", "100,8,3:g3",
+                                                           "100,8,3:g3:i"))
     print(f"mesh_convergence: reference={a.reference} weights={a.weights} "
           f"default_rms_um={dflt[0]:.1f} graded_rms_um={grad[0]:.1f} "
-          f"default_bias_Ea_pct={dflt[1]:+.1f} "
-          f"graded_bias_Ea_pct={grad[1]:+.1f}")
+          f"hex8i_rms_um={im[0]:.1f} default_bias_Ea_pct={dflt[1]:+.1f} "
+          f"graded_bias_Ea_pct={grad[1]:+.1f} hex8i_bias_Ea_pct={im[1]:+.1f}")
 
 
 if __name__ == "__main__":

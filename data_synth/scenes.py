@@ -329,6 +329,8 @@ class Scene:
     effects: dict[str, float] = field(default_factory=dict)
     #: truth mesh density (elements along x, y, z); finer than the inversion's default.
     truth_mesh: tuple[int, int, int] = (80, 10, 4)
+    #: the truth's element: "hex8" or "hex8i" (incompatible modes; fem.element.ELEMENTS)
+    truth_element: str = "hex8"
     #: unknowns the user wants identified: name -> (low, high, scale)
     unknowns: dict[str, tuple[float, float, str]] = field(default_factory=dict)
     #: which end faces/intervals the boundary conditions act on (for the experiment file)

@@ -105,7 +105,8 @@ def problem_from_scene(scene: Scene, mesh: tuple[int, int, int] | None = None,
         mesh=tuple(int(v) for v in (mesh or scene.truth_mesh)), supports=sup,
         lift_times=tuple(t_hist), lift_mm=tuple(lift), frame_times=tuple(times),
         pins=tuple(map(tuple, true_pin_material(scene))), material=model, inclusion=kind,
-        force_from=lifted, defaults=defaults, z_breaks=tuple(zb), levels=levels)
+        force_from=lifted, defaults=defaults, z_breaks=tuple(zb), levels=levels,
+        element=scene.truth_element)
 
 
 def effect_parameters(scene: Scene) -> dict[str, float]:
@@ -202,6 +203,7 @@ def simulate(scene: Scene, mesh: tuple[int, int, int] | None = None) -> Truth:
         out["force"] = np.asarray(out["force"])[own]
     record: dict[str, Any] = {k: v for k, v in full.items()}
     record.update(material=problem.material, truth_mesh=list(problem.mesh),
+                  truth_element=problem.element,
                   mesh_cells=[len(np.unique(m.points[:, a])) - 1 for a in range(3)])
     if "force" in out:
         record["lift_force_N_max"] = float(np.abs(out["force"]).max())

@@ -1,5 +1,6 @@
 """The trilinear hexahedron (hex8): shape functions, quadrature, reference gradients and
-point location (material points anywhere in the mesh).
+point location (material points anywhere in the mesh); and the gradients of the hex8's
+incompatible modes (Wilson, Taylor; the enhanced-strain hex8 of Simo and Armero).
 
 Array layout: batch axes first, ``dNdX_cqaJ`` is (cells, quadrature points, nodes, 3).
 """
@@ -75,6 +76,41 @@ def reference_geometry(points: np.ndarray, cells: np.ndarray, order: int = 2
     dNdX = np.einsum("qaj,cqji->cqai", dN, Jinv)
     dV = detJ * w[None, :]
     return ReferenceGeometry(np.ascontiguousarray(dNdX), dV, hex8_N(xi), dV.sum(axis=1))
+
+
+ELEMENTS = ("hex8", "hex8i")
+"""Element formulations: ``"hex8"`` the trilinear hexahedron (with the mean-dilatation
+volumetric part); ``"hex8i"`` the same with three incompatible bubble modes per direction
+(9 internal dofs a cell, condensed per cell), which removes the shear locking of hex8 in
+bending (Abaqus' C3D8I is this element)."""
+
+
+def check_element(element: str) -> str:
+    if element not in ELEMENTS:
+        raise InputError(f"element {element!r}: use one of {', '.join(ELEMENTS)}")
+    return element
+
+
+def incompatible_gradients(points: np.ndarray, cells: np.ndarray, order: int = 2
+                           ) -> np.ndarray:
+    """Material gradients (C, Q, 3, 3) of the incompatible modes M_k = 1 - xi_k^2.
+
+    Row k is dM_k/dX at each quadrature point, taken with the Jacobian at the cell centre
+    J0 and scaled by det J0 / det J (Taylor, Beresford and Wilson 1976): the modes then
+    integrate to a zero mean gradient over any cell, so the element passes the patch test
+    on distorted meshes, and a homogeneous deformation leaves them at zero. In the
+    enhanced deformation gradient F = I + sum_a u_a (x) grad N_a + sum_k alpha_k (x)
+    grad M_k they act as three extra "nodes" with 3-vector amplitudes alpha_k.
+    """
+    xi, _ = gauss_hex(order)
+    Xe = points[cells]  # (C, 8, 3)
+    J = np.einsum("cai,qaj->cqij", Xe, hex8_dN(xi))
+    J0 = np.einsum("cai,aj->cij", Xe, hex8_dN(np.zeros((1, 3)))[0])
+    J0inv = np.linalg.inv(J0)
+    scale = np.linalg.det(J0)[:, None] / np.linalg.det(J)  # (C, Q)
+    dM = -2.0 * np.einsum("qk,kj->qkj", xi, np.eye(3))  # dM_k/dxi_j (Q, 3, 3)
+    G = np.einsum("qkj,cji->cqki", dM, J0inv) * scale[:, :, None, None]
+    return np.ascontiguousarray(G)
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from fem.element import check_element
 from softscope.errors import InputError
 
 PARAMETERS = {
@@ -110,6 +111,9 @@ class BeamProblem:
     an inclusion the mesh follows its ends (as ``follow_inclusion``). On the experiment
     beam 100 x 8 x 3 cells graded 3 are 2.5 um rms from 400 x 8 x 3 uniform ones, as
     close as 200 x 8 x 3 uniform, at the cost of 100 (benchmarks/mesh_convergence.py).
+    ``element``: ``"hex8"`` (default) or ``"hex8i"``, hex8 with incompatible modes
+    (:data:`fem.element.ELEMENTS`): hex8 locks in bending across a cell that is wide for
+    its height (the section of a wide beam curls across its width), hex8i does not.
     """
 
     length: float
@@ -133,6 +137,7 @@ class BeamProblem:
     tol: float = 1e-8
     follow_inclusion: bool = False
     grading: float = 0.0
+    element: str = "hex8"
 
     def __post_init__(self) -> None:
         for k in ("length", "width", "thickness"):
@@ -170,6 +175,7 @@ class BeamProblem:
                 or g < 0:
             raise InputError(f"mesh grading must be a number >= 0 (0: uniform cells), got "
                              f"{g!r}")
+        check_element(self.element)
 
     def with_defaults(self, **kw: float) -> "BeamProblem":
         d = dict(self.defaults)
@@ -388,7 +394,7 @@ class ForwardModel:
             mat = Viscoelastic(mat, prony=((params["visco_g"], params["visco_tau"]),))
         entry = self._mesh_entry(params)
         mesh = entry["mesh"]
-        model = Model(mesh, mat, E=params["E_b"], linear_solver="auto")
+        model = Model(mesh, mat, E=params["E_b"], linear_solver="auto", element=p.element)
         # share the per-process caches (reference geometry, sparsity patterns, solver
         # analysis) of this mesh
         shared = entry.setdefault("shared", {})

@@ -53,6 +53,8 @@ class EmbeddedMembrane:
     thickness: float
     E: float
     z: float
+    #: (M, 4, 3, 2) in-plane gradients of hex8i's incompatible modes at the film's points
+    G_modes: np.ndarray | None = None
 
     @property
     def area(self) -> float:
@@ -62,16 +64,28 @@ class EmbeddedMembrane:
         """Membrane shear modulus per covered cell, MPa: (E_film - E_matrix) / 3."""
         return (self.E - E_cells[self.cells]) * 1e-6 / 3.0
 
-    def evaluate(self, u_e: np.ndarray, mu: np.ndarray, want_K: bool = True
+    def evaluate(self, u_e: np.ndarray, mu: np.ndarray, want_K: bool = True,
+                 rows: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray | None, float]:
         """Forces (M, 24), tangents (M, 24, 24) (None when not wanted) and the smallest
         area ratio det(F2) of the film (> 0 unless the film folds), for cell nodal
-        displacements ``u_e`` (M, 8, 3) and shear moduli ``mu`` (M,) MPa."""
-        M = len(self.cells)
-        w = self.thickness * self.dA * mu[:, None]  # (M, 4) MPa mm^3 = N mm
-        fe = np.zeros((M, 24))
-        Km = np.zeros((M, 24, 24) if want_K else (1, 24, 24))
-        J = kernels.membrane_force_stiffness(np.ascontiguousarray(u_e, dtype=float), self.G,
+        displacements ``u_e`` (M, 8, 3) and shear moduli ``mu`` (M,) MPa. With hex8i,
+        ``u_e`` (M, 11, 3) holds the cells' incompatible modes after the nodes: the film
+        then stretches with the cell's enhanced deformation (forces (M, 33)), as the solid
+        around it does, not with the nodal interpolation alone. ``rows``: only these of
+        the film's cells (``u_e`` and ``mu`` are theirs)."""
+        G, dA, Gm = self.G, self.dA, self.G_modes
+        if rows is not None:
+            G, dA, Gm = G[rows], dA[rows], Gm[rows]
+        M = len(G)
+        w = self.thickness * dA * mu[:, None]  # (M, 4) MPa mm^3 = N mm
+        if u_e.shape[1] == 11:
+            G = np.concatenate([G, Gm], axis=2)
+        G = np.ascontiguousarray(G)
+        nd = 3 * G.shape[2]
+        fe = np.zeros((M, nd))
+        Km = np.zeros((M, nd, nd) if want_K else (1, nd, nd))
+        J = kernels.membrane_force_stiffness(np.ascontiguousarray(u_e, dtype=float), G,
                                              np.ascontiguousarray(w), fe, Km, want_K)
         return fe, (Km if want_K else None), float(np.sqrt(max(J, 0.0)))
 
@@ -132,9 +146,14 @@ def embed_membrane(points: np.ndarray, cells: np.ndarray, z: float, thickness: f
             q += 1
     dN = hex8_dN(xi.reshape(-1, 3)).reshape(M, 4, 8, 3)
     G = dN[..., :2] * (2.0 / h[:, None, None, :2])  # dN/dX, dN/dY
+    # hex8i's modes M_k = 1 - xi_k^2 in a box cell (J constant, no det J0 / det J factor):
+    # dM_k/dX_k = -2 xi_k (2 / h_k); in the film's plane only k = 0, 1 have a gradient
+    Gm = np.zeros((M, 4, 3, 2))
+    for k in range(2):
+        Gm[:, :, k, k] = -2.0 * xi[:, :, k] * (2.0 / h[:, None, k])
     dA = np.repeat((0.25 * (x1 - x0) * (y1 - y0))[sel][:, None], 4, axis=1)
     return EmbeddedMembrane(sel, np.ascontiguousarray(G), dA, float(thickness), float(E),
-                            float(z))
+                            float(z), np.ascontiguousarray(Gm))
 
 
 def film_cantilever_tip(kind: str, nx: int, L: float = 60.0, H: float = 3.0, b: float = 2.0,

@@ -25,7 +25,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from fem import kernels
-from fem.element import ReferenceGeometry, locate_points, reference_geometry
+from fem.element import (ReferenceGeometry, check_element, incompatible_gradients,
+                         locate_points, reference_geometry)
 from fem.linsolve import SymmetricSolver
 from fem.materials import Material, NeoHookean, Viscoelastic, first_piola
 from fem.mesh import Mesh
@@ -245,12 +246,16 @@ class Model:
     E : Young's modulus of the matrix, Pa (scalar) or per cell (C,).
     density : kg/m^3 (used by gravity and by dynamics).
     quadrature : Gauss order per direction (2 = 8 points per cell).
+    element : "hex8" (trilinear) or "hex8i" (hex8 with incompatible modes: no shear locking
+        in bending, about 1.5x the cost per solve; fem.element.ELEMENTS).
     linear_solver : "auto" (MKL Pardiso when available, else SuperLU), "pardiso", "splu".
     """
 
     def __init__(self, mesh: Mesh, material: Material, E: float | np.ndarray,
-                 density: float = 0.0, quadrature: int = 2, linear_solver: str = "auto"):
+                 density: float = 0.0, quadrature: int = 2, linear_solver: str = "auto",
+                 element: str = "hex8"):
         self.mesh = mesh
+        self.element = check_element(element)
         self.material = material
         self.set_modulus(E)
         if not np.isfinite(density) or density < 0:
@@ -263,6 +268,8 @@ class Model:
         self.quadrature = quadrature
         self.linear_solver = linear_solver
         self._geo: ReferenceGeometry | None = None
+        self._dN_im: np.ndarray | None = None
+        self._im_last: tuple | None = None
         self._keep_Ke = True
         self._use_predictor = "extrapolate"
         self._length = float(np.ptp(mesh.points, axis=0).max())
@@ -278,6 +285,8 @@ class Model:
         # caches are rebuilt lazily in each worker process (cheap, once per worker)
         d["_patterns"] = {}
         d["_mass"] = None
+        d["_dN_im"] = None
+        d["_im_last"] = None
         return d
 
     @property
@@ -441,70 +450,18 @@ class Model:
         ``p_geo`` is the three-field pressure iterate used in the volumetric geometric
         stiffness (None: the consistent pressure U'(theta(u)))."""
         geo = self.geometry
-        Cn, Q = geo.dV.shape
+        Cn = geo.dV.shape[0]
         u_e = u[pat.dofs].reshape(Cn, 8, 3)
-        mat = self.material
-        E = self.E_cells * PA_TO_MPA
-        fe = np.zeros((Cn, 24))
         data = np.zeros(pat.nnz) if want_K else np.zeros(0)
-        keep_Ke = want_K and self._keep_Ke
-        aux = None
-        new_state = None
-        visco = isinstance(mat, Viscoelastic) and mat.n_branches > 0 \
-            and type(mat.base) is NeoHookean
-        if type(mat) is NeoHookean or visco:
-            nh = mat.base if visco else mat
-            K = nh.bulk_modulus(E)
-            if p_geo is None:
-                F = kernels.deformation_gradient(u_e, geo.dNdX)
-                theta, jmin = kernels.cell_dilatation(F, geo.dV, geo.volume)
-                self._check_jacobian(jmin)
-                p_geo = K * (theta - 1.0)
-            g = np.empty((Cn, 24))
-            theta = np.empty(Cn)
-            jmin = np.empty(Cn)
-            Ke = np.zeros((Cn, 24, 24)) if keep_Ke else np.zeros((1, 24, 24))
-            if visco:
-                Hs, gxi = mat.history(state["Q"], state["Siso"], dt)
-                H = Hs.sum(axis=0).reshape(Cn, Q, 3, 3)
-                Siso = np.empty((Cn, Q, 3, 3))
-            else:
-                H, gxi, Siso = np.zeros((1, 1, 3, 3)), 0.0, np.zeros((1, 1, 3, 3))
-            kernels.neo_hooke_mixed(u_e, geo.dNdX, geo.dV, geo.volume, nh.shear_modulus(E),
-                                    K, np.asarray(p_geo, float), fe, Ke, g, theta, jmin,
-                                    want_K, pat.index, data, keep_Ke, visco, H, float(gxi),
-                                    Siso)
-            self._check_jacobian(jmin)
-            aux = (g, theta)
-            if visco:
-                Siso = Siso.reshape(-1, 3, 3)
-                new_state = {"Q": mat.update(Hs, Siso, dt), "Siso": Siso}
-        else:
-            Ke = np.zeros((Cn, 24, 24))
-            F = kernels.deformation_gradient(u_e, geo.dNdX)
-            theta, jmin = kernels.cell_dilatation(F, geo.dV, geo.volume)
-            self._check_jacobian(jmin)
-            Fq = F.reshape(-1, 3, 3)
-            Cq = np.einsum("nki,nkj->nij", Fq, Fq)
-            Eq = np.repeat(E, Q)
-            if isinstance(mat, Viscoelastic) and mat.n_branches:
-                S, CC, Qn, Siso = mat.stress_visco(Cq, Eq, state["Q"], state["Siso"], dt)
-                new_state = {"Q": Qn, "Siso": Siso}
-            else:
-                S, CC = mat.stress(Cq, Eq)
-            P, A = first_piola(Fq, S, CC)
-            kernels.element_force_stiffness(geo.dNdX, geo.dV, P.reshape(Cn, Q, 3, 3),
-                                            A.reshape(Cn, Q, 3, 3, 3, 3), fe, Ke)
-            if mat.mixed:
-                _, dU, ddU = mat.volumetric(theta, E)
-                g = np.empty((Cn, 24))
-                kernels.volumetric_force_stiffness(F, geo.dNdX, geo.dV, geo.volume, dU,
-                                                   dU if p_geo is None else p_geo, ddU,
-                                                   fe, Ke, g, want_K)
-                aux = (g, theta)
+        if self.element == "hex8i":
+            fe, Ke, new_state, aux = self._condensed_terms(u_e, state, dt, p_geo)
             if want_K:
                 kernels.scatter_add(Ke.ravel(), pat.index, data)
-        for m in self.membranes:
+        else:
+            fe, Ke, new_state, aux = self._cell_terms(u_e, geo.dNdX, state, dt, p_geo, want_K,
+                                                      pat.index, data,
+                                                      want_K and self._keep_Ke)
+        for m in self.membranes if self.element == "hex8" else ():  # (hex8i: in the cells)
             fm, Km, jm = m.evaluate(u_e[m.cells], m.shear_excess(self.E_cells), want_K)
             if not jm > 0:
                 raise _StepFailed("membrane folded (area ratio <= 0)")
@@ -517,6 +474,205 @@ class Model:
         r = np.zeros(pat.ndof)
         kernels.scatter_vec(fe, pat.dofs, r)
         return r, (data if want_K else None), new_state, Ke, aux
+
+    def _cell_terms(self, u_e, dNdX, state, dt, p_geo, want_K, index, data, keep_Ke,
+                    sub=None):
+        """Cell forces fe (C, nd), matrices Ke (C, nd, nd) (all cells if ``keep_Ke``, else a
+        placeholder), the new viscoelastic state and the mean-dilatation (g, theta), for
+        cells of NN = dNdX.shape[2] "nodes" (nd = 3 NN). With a non-empty ``index`` the
+        tangent is also added into the CSR ``data``. ``sub``: u_e and dNdX are those of
+        these cells only (rate-independent materials)."""
+        geo = self.geometry
+        dV, vol = geo.dV, geo.volume
+        E = self.E_cells * PA_TO_MPA
+        if sub is not None:
+            dV, vol, E = dV[sub], vol[sub], E[sub]
+            p_geo = None if p_geo is None else np.asarray(p_geo)[sub]
+        Cn, Q = dV.shape
+        nd = 3 * dNdX.shape[2]
+        mat = self.material
+        fe = np.zeros((Cn, nd))
+        aux = None
+        new_state = None
+        # the fused kernel: Neo-Hookean, and its viscoelastic form (every mixed material;
+        # the generic path below is for the pointwise ones)
+        is_ve = isinstance(mat, Viscoelastic)
+        visco = is_ve and mat.n_branches > 0
+        if type(mat) is NeoHookean or (is_ve and type(mat.base) is NeoHookean):
+            nh = mat.base if is_ve else mat
+            K = nh.bulk_modulus(E)
+            if p_geo is None:
+                F = kernels.deformation_gradient(u_e, dNdX)
+                theta, jmin = kernels.cell_dilatation(F, dV, vol)
+                self._check_jacobian(jmin)
+                p_geo = K * (theta - 1.0)
+            g = np.empty((Cn, nd))
+            theta = np.empty(Cn)
+            jmin = np.empty(Cn)
+            Ke = np.zeros((Cn, nd, nd)) if keep_Ke else np.zeros((1, nd, nd))
+            if visco:
+                if sub is not None:
+                    raise ValueError("a subset of cells with a viscoelastic state")
+                Hs, gxi = mat.history(state["Q"], state["Siso"], dt)
+                H = Hs.sum(axis=0).reshape(Cn, Q, 3, 3)
+                Siso = np.empty((Cn, Q, 3, 3))
+            else:
+                H, gxi, Siso = np.zeros((1, 1, 3, 3)), 0.0, np.zeros((1, 1, 3, 3))
+            mu = nh.shear_modulus(E)
+            kstab = self._kstab(mu, K) if nd > 24 else np.zeros(0)
+            kernels.neo_hooke_mixed(u_e, dNdX, dV, vol, mu,
+                                    K, np.asarray(p_geo, float), fe, Ke, g, theta, jmin,
+                                    want_K, index, data, keep_Ke, visco, H, float(gxi),
+                                    Siso, kstab)
+            self._check_jacobian(jmin)
+            aux = (g, theta)
+            if visco:
+                Siso = Siso.reshape(-1, 3, 3)
+                new_state = {"Q": mat.update(Hs, Siso, dt), "Siso": Siso}
+        else:
+            Ke = np.zeros((Cn, nd, nd))
+            F = kernels.deformation_gradient(u_e, dNdX)
+            theta, jmin = kernels.cell_dilatation(F, dV, vol)
+            self._check_jacobian(jmin)
+            Fq = F.reshape(-1, 3, 3)
+            Cq = np.einsum("nki,nkj->nij", Fq, Fq)
+            Eq = np.repeat(E, Q)
+            if isinstance(mat, Viscoelastic) and mat.n_branches:
+                S, CC, Qn, Siso = mat.stress_visco(Cq, Eq, state["Q"], state["Siso"], dt)
+                new_state = {"Q": Qn, "Siso": Siso}
+            else:
+                S, CC = mat.stress(Cq, Eq)
+            P, A = first_piola(Fq, S, CC)
+            kernels.element_force_stiffness(dNdX, dV, P.reshape(Cn, Q, 3, 3),
+                                            A.reshape(Cn, Q, 3, 3, 3, 3), fe, Ke)
+            if mat.mixed:
+                _, dU, ddU = mat.volumetric(theta, E)
+                g = np.empty((Cn, nd))
+                kernels.volumetric_force_stiffness(F, dNdX, dV, vol, dU,
+                                                   dU if p_geo is None else p_geo, ddU,
+                                                   fe, Ke, g, want_K)
+                aux = (g, theta)
+            if want_K and index.size:
+                kernels.scatter_add(Ke.ravel(), index, data)
+        return fe, Ke, new_state, aux
+
+    # hex8i's pointwise volumetric term (kernels.neo_hooke_mixed ``kstab``), in shear
+    # moduli. Mean dilatation alone leaves hex8i three near-zero-energy modes a cell (a
+    # volume change varying inside it around a zero mean: bending hides in them and the
+    # element is far too soft); the full bulk modulus there locks (hex8 with 9 incompatible
+    # modes is not locking-free in 3D). Measured on cantilevers (docs/fe_inversion.md,
+    # "hex8i"): with 5 shear moduli coarse meshes of 2-3 cells through the thickness are
+    # within 1.7 % of the converged tip deflection, 1 cell +6-8 % (1 and 30 shear moduli:
+    # +35 % and -4 % there); every value converges to the same answer.
+    IM_KSTAB = 5.0
+    # local Newton on the modes until |f_a| <= IM_TOL max |f_u|. The condensed force
+    # carries the first-order correction -K_ua K_aa^-1 f_a, so what is left of an f_a at
+    # the tolerance is of second order (~1e-10 of the forces)
+    IM_TOL = 1e-5
+    IM_MAX_STEPS = 25
+
+    def _kstab(self, mu, K):
+        return np.minimum(K, self.IM_KSTAB * mu)
+
+    @property
+    def _incompatible_dN(self) -> np.ndarray:
+        """(C, Q, 11, 3): the hex8 gradients followed by the incompatible modes'."""
+        if self._dN_im is None:
+            geo = self.geometry
+            G = incompatible_gradients(self.mesh.points, self.mesh.cells, self.quadrature)
+            self._dN_im = np.ascontiguousarray(np.concatenate([geo.dNdX, G], axis=2))
+        return self._dN_im
+
+    def _condensed_terms(self, u_e, state, dt, p_geo):
+        """hex8i: solve each cell's incompatible modes for its nodal displacements (local
+        Newton on f_a = 0), then condense them out: K = K_uu - K_ua K_aa^-1 K_au,
+        f = f_u - K_ua K_aa^-1 f_a, and g = g_u - K_ua K_aa^-1 g_a for the three-field
+        pressure update. The modes are thus a function of the nodal displacements: no state
+        across Newton iterations, steps or cut-backs (the last evaluation only gives the
+        first estimate, alpha - K_aa^-1 K_au du, linearised from there)."""
+        Cn = u_e.shape[0]
+        dN = self._incompatible_dN
+        alpha = np.zeros((Cn, 3, 3))
+        if self._im_last is not None and self._im_last[0].shape == u_e.shape:
+            ue0, a0, R0 = self._im_last
+            alpha = a0 - np.matmul(R0, (u_e - ue0).reshape(Cn, 24, 1)).reshape(Cn, 3, 3)
+        none = np.zeros(0, dtype=np.int64)
+
+        def cells(alpha, sub=None, pg=p_geo):
+            ue = u_e if sub is None else u_e[sub]
+            ue = np.ascontiguousarray(np.concatenate([ue, alpha], axis=1))
+            out = self._cell_terms(ue, dN if sub is None else dN[sub], state, dt, pg,
+                                   True, none, np.zeros(0), True, sub)
+            # the films stretch with the cells' enhanced deformation, modes included
+            for m in self.membranes:
+                if sub is None:
+                    pos, mine = m.cells, slice(None)
+                else:
+                    mine = np.flatnonzero(np.isin(m.cells, sub))
+                    pos = np.searchsorted(sub, m.cells[mine])
+                if len(pos) == 0:
+                    continue
+                fm, Km, jm = m.evaluate(ue[pos], m.shear_excess(self.E_cells)[mine], True,
+                                        None if sub is None else mine)
+                if not jm > 0:
+                    raise _StepFailed("membrane folded (area ratio <= 0)")
+                out[0][pos] += fm
+                out[1][pos] += Km
+            return out
+
+        try:
+            fe, Ke, new_state, aux = cells(alpha)
+        except _StepFailed:
+            # the estimate inverts a cell (after a cut-back or a long extrapolation): start
+            # the modes again from zero, the plain hex8 (admissible where u is)
+            alpha = np.zeros((Cn, 3, 3))
+            fe, Ke, new_state, aux = cells(alpha)
+        # local Newton steps on the modes of the cells not yet converged (each step halved
+        # while it inverts a cell); rate-independent: only those cells are evaluated again
+        partial = new_state is None
+        for _ in range(self.IM_MAX_STEPS):
+            fa = fe[:, 24:]
+            lim = self.IM_TOL * max(np.abs(fe[:, :24]).max(), 1e-300)
+            bad = np.flatnonzero(np.abs(fa).max(axis=1) > lim)
+            if bad.size == 0:
+                break
+            da = np.linalg.solve(Ke[bad, 24:, 24:], -fa[bad, :, None]).reshape(-1, 3, 3)
+            if not np.all(np.isfinite(da)):
+                raise _StepFailed("singular incompatible-mode block")
+            for _ in range(5):
+                trial = alpha.copy()
+                trial[bad] += da
+                try:
+                    if partial:
+                        # (the consistent pressure in K_aa: the exact Newton step on f_a)
+                        fb, Kb, _, ab = cells(trial[bad], bad, None)
+                        fe[bad], Ke[bad] = fb, Kb
+                        if aux is not None:
+                            aux[0][bad], aux[1][bad] = ab
+                    else:
+                        fe, Ke, new_state, aux = cells(trial)
+                    alpha = trial
+                    break
+                except _StepFailed:
+                    da = 0.5 * da
+            else:
+                raise _StepFailed("element inversion (det F <= 0) in the incompatible modes")
+            if np.abs(da).max() <= 1e-13 * self._length:
+                break  # round-off level (e.g. the stress-free state, where f_u = 0)
+        else:
+            raise _StepFailed("the incompatible modes did not converge")
+        fc = np.empty((Cn, 24))
+        Kc = np.empty((Cn, 24, 24))
+        gc = np.empty((Cn, 24))
+        R = np.empty((Cn, 9, 24))
+        da = np.empty((Cn, 9))
+        g = aux[0] if aux is not None else np.zeros((Cn, 33))
+        if not kernels.condense_modes(fe, Ke, g, fc, Kc, gc, R, da):
+            raise _StepFailed("singular incompatible-mode block")
+        if aux is not None:
+            aux = (gc, aux[1])
+        self._im_last = (u_e.copy(), alpha + da.reshape(Cn, 3, 3), R)
+        return fc, Kc, new_state, aux
 
     @staticmethod
     def _check_jacobian(jmin: np.ndarray) -> None:

@@ -291,6 +291,9 @@ class Inversion(_Strict):
     #: cells along x graded towards the supports' edges and the inclusion's ends: about
     #: 1 + grading times smaller there (0: uniform; see fem.forward.BeamProblem)
     grading: Annotated[float, Field(ge=0, le=50)] = 0.0
+    #: the FE element: "hex8", or "hex8i" (hex8 with incompatible modes: no locking in
+    #: bending across a wide beam; see fem.element.ELEMENTS)
+    element: Literal["hex8", "hex8i"] = "hex8"
 
 
 class Diagnosis(_Strict):
@@ -589,7 +592,8 @@ class Experiment(_Strict):
         return ("box", {}, []) if "E_a" in names else (None, {}, [])
 
     def to_problem(self, mesh: tuple[int, int, int] | None = None, levels: int = 32,
-                   defaults: dict[str, float] | None = None, grading: float | None = None):
+                   defaults: dict[str, float] | None = None, grading: float | None = None,
+                   element: str | None = None):
         """The FE problem of the experiment.
 
         Parameters
@@ -598,6 +602,8 @@ class Experiment(_Strict):
         levels : lift levels solved (rate-independent models interpolate between them).
         grading : cells along x graded towards the supports' edges and the inclusion's
             ends (``BeamProblem.grading``; default: the file's ``[inversion] grading``).
+        element : "hex8" or "hex8i" (``BeamProblem.element``; default: the file's
+            ``[inversion] element``).
         defaults : extra parameter values (override ``[[known]]``, the inclusion geometry,
             the unknowns' starting values, nu from the material).
 
@@ -648,6 +654,7 @@ class Experiment(_Strict):
             material=self.material.fem_name, inclusion=kind, force_from=lifted, defaults=d,
             z_breaks=tuple(zb), levels=levels,
             grading=float(self.inversion.grading if grading is None else grading),
+            element=self.inversion.element if element is None else element,
             # unknown inclusion ends along x: the mesh follows them (see BeamProblem)
             follow_inclusion=kind is not None and bool(
                 {"C_x", "W_x"} & {u.canonical for u in self.unknowns}))

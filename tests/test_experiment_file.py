@@ -89,6 +89,17 @@ def test_inversion_grading_reaches_the_fe_problem(written):
     _fails(doc, "inversion.grading:", "greater than or equal to 0")
 
 
+def test_inversion_element_reaches_the_fe_problem(written):
+    doc = _doc(written, "experiment-beam")
+    assert parse_experiment(doc, "exp.toml").to_problem(mesh=(10, 2, 2)).element == "hex8"
+    doc.setdefault("inversion", {})["element"] = "hex8i"
+    exp = parse_experiment(doc, "exp.toml")
+    assert exp.to_problem(mesh=(10, 2, 2)).element == "hex8i"
+    assert exp.to_problem(mesh=(10, 2, 2), element="hex8").element == "hex8"  # the CLI's
+    doc["inversion"]["element"] = "hex20"
+    _fails(doc, "inversion.element:", "'hex8'", "'hex8i'")
+
+
 def _doc(written, name="paper-beam"):
     return tomllib.loads(written[name][1].read_text())
 

@@ -400,6 +400,22 @@ def test_invert_grading_is_recorded_and_a_resume_must_keep_the_model(cli_case, c
         assert "--grading must be a number in [0, 50]" in capsys.readouterr().err
 
 
+def test_invert_element_is_recorded_and_a_resume_must_keep_it(cli_case, cli_run, capsys):
+    """``--element``: in result.json's model; a resume with the other element is refused
+    (its trials simulated another model), as is an element softscope does not have."""
+    from softscope.cli import main
+
+    d = cli_case[0]
+    assert cli_run["model"]["element"] == "hex8"
+    args = _resumed_copy(d, "inv_elem")
+    assert main(args + ["--resume", "--element", "hex8i"]) == 2
+    err = capsys.readouterr().err
+    assert "was written by a different run: field 'model'" in err, err
+    with pytest.raises(SystemExit):
+        main(args + ["--resume", "--element", "hex20"])
+    assert "invalid choice: 'hex20'" in capsys.readouterr().err
+
+
 def test_invert_command_input_errors_name_the_file_and_line(cli_case, tmp_path, capsys):
     from softscope.cli import main
 

@@ -175,3 +175,18 @@ def test_a_graded_mesh_is_closer_to_a_fine_one_at_the_same_cost():
     assert err_g < 0.75 * err_u, (err_g, err_u)
     with pytest.raises(InputError, match="grading"):
         dataclasses.replace(base, grading=-1.0)
+
+
+def test_the_element_choice_reaches_the_fe_model():
+    """``BeamProblem.element``: hex8i is what the forward model solves with (a softer
+    answer across the width than hex8 on the same cells, close to it), and a name it does
+    not know is refused."""
+    base = dataclasses.replace(_experiment_problem(levels=4), mesh=(20, 4, 2))
+    fm = ForwardModel(dataclasses.replace(base, element="hex8i"))
+    hex8i = fm.predict()
+    hex8 = ForwardModel(base).predict()
+    d = np.abs(hex8i["pins"] - hex8["pins"]).max()
+    assert 1e-3 < d < 2.0, d  # (measured 1.08 mm on these 20 cells along 100 mm)
+    assert np.abs(hex8i["force"]).max() < np.abs(hex8["force"]).max()  # less locking
+    with pytest.raises(InputError, match="element 'hex27': use one of hex8, hex8i"):
+        dataclasses.replace(base, element="hex27")

@@ -447,8 +447,12 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     if grading is not None and (isinstance(grading, bool)
                                 or not isinstance(grading, (int, float))):
         raise InputError(f"{fit}: model.grading must be a number, got {grading!r}")
+    element = model_doc.get("element")
+    if element is not None and element not in ("hex8", "hex8i"):
+        raise InputError(f"{fit}: model.element must be hex8 or hex8i, got {element!r}")
     problem = exp.to_problem(mesh=mesh, levels=levels,
-                             grading=None if grading is None else float(grading))
+                             grading=None if grading is None else float(grading),
+                             element=element)
     fm_meshes = _fine_meshes(fine_mesh, problem.mesh)
     import dataclasses
 

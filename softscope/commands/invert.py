@@ -263,6 +263,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "[inversion] grading, else 0 = uniform; 3 makes 100 cells along the "
                    "experiment beam about as close to a model converged along x as 200 "
                    "uniform ones)")
+    p.add_argument("--element", choices=("hex8", "hex8i"),
+                   help="the FE element: hex8, or hex8i = hex8 with incompatible modes, "
+                   "which does not lock in bending across a wide beam's width (about 1.5x "
+                   "the cost per simulation; default: [inversion] element, else hex8)")
     p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
                    help="how a cell partly inside the inclusion mixes the two moduli "
                    "(default: the FE model's, geometric)")
@@ -457,7 +461,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            check_mesh: tuple[int, int, int] | str | None = None,
            frame: str = "auto",
            refine_mesh: tuple[int, int, int] | str | None = None,
-           grading: float | None = None) -> dict[str, Any]:
+           grading: float | None = None, element: str | None = None) -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
@@ -482,6 +486,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     if grading is not None and not (np.isfinite(grading) and 0 <= grading <= 50):
         raise InputError(f"--grading must be a number in [0, 50] (0: uniform cells), got "
                          f"{grading}")
+    if element is not None and element not in ("hex8", "hex8i"):
+        raise InputError(f"--element {element!r}: use hex8 or hex8i")
     exp_path, obs_path = Path(experiment), Path(observed)
     exp = load_experiment(exp_path)
     y, s = read_trajectories(obs_path, exp, sigma_mm)
@@ -510,7 +516,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     if resume and not journal.exists():
         raise InputError(f"--resume: no journal {journal} to resume")
     out.mkdir(parents=True, exist_ok=True)
-    problem = exp.to_problem(mesh=mesh, levels=levels, grading=grading)
+    problem = exp.to_problem(mesh=mesh, levels=levels, grading=grading, element=element)
     if blend is not None:
         import dataclasses
 
@@ -538,7 +544,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
             raise InputError(f"{flag} {check_mesh!r}: expected NX,NY,NZ or 'auto'")
         check_mesh = tuple(2 * int(n) for n in problem.mesh)    # type: ignore[assignment]
     if check_mesh is not None:
-        cp = exp.to_problem(mesh=check_mesh, levels=levels, grading=problem.grading)
+        cp = exp.to_problem(mesh=check_mesh, levels=levels, grading=problem.grading,
+                            element=problem.element)
         if cp.mesh == problem.mesh:
             raise InputError(f"{flag} {','.join(map(str, check_mesh))} is the "
                              "inversion's own mesh: give a finer one")
@@ -563,7 +570,10 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                    journal_meta={"model": {
                        "mesh": list(problem.mesh), "levels": levels,
                        "grading": problem.grading, "blend": problem.blend,
-                       "material": problem.material, "inclusion": problem.inclusion}})
+                       "material": problem.material, "inclusion": problem.inclusion,
+                       # (absent = hex8: journals written before the choice existed)
+                       **({} if problem.element == "hex8" else
+                          {"element": problem.element})}})
     wall = time.time() - t0
     frame_doc = {"rule": rule, "why": rule_why, "actuator_x_mm": act_x}
     if isinstance(model, TrackedFrameModel):
@@ -605,6 +615,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         "model": {"mesh": list(problem.mesh), "levels": levels,
                   "material": problem.material, "inclusion": problem.inclusion,
                   "blend": problem.blend, "grading": problem.grading,
+                  "element": problem.element,
                   "check_mesh": None if check is None else list(check.problem.mesh),
                   "refined_on_check_mesh": bool(check_steps),
                   "frame": frame_doc, "pin_height_mm": float(exp.pins.height_mm or 0.0),
@@ -663,7 +674,7 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
                      check_mesh=_mesh(args.check_mesh, "--check-mesh", auto=True),
                      frame=args.frame,
                      refine_mesh=_mesh(args.refine_mesh, "--refine-mesh", auto=True),
-                     grading=args.grading)
+                     grading=args.grading, element=args.element)
     finally:
         bar.close()
     text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
