@@ -112,8 +112,9 @@ class BeamProblem:
     beam 100 x 8 x 3 cells graded 3 are 2.5 um rms from 400 x 8 x 3 uniform ones, as
     close as 200 x 8 x 3 uniform, at the cost of 100 (benchmarks/mesh_convergence.py).
     ``element``: ``"hex8"`` (default) or ``"hex8i"``, hex8 with incompatible modes
-    (:data:`fem.element.ELEMENTS`): hex8 locks in bending across a cell that is wide for
-    its height (the section of a wide beam curls across its width), hex8i does not.
+    (:data:`fem.element.ELEMENTS`): hex8 locks in bending, hex8i does not. On the experiment
+    beam it pays with 6 cells through the thickness, not with 3 (benchmarks/
+    mesh_convergence.py).
     """
 
     length: float

@@ -247,7 +247,7 @@ class Model:
     density : kg/m^3 (used by gravity and by dynamics).
     quadrature : Gauss order per direction (2 = 8 points per cell).
     element : "hex8" (trilinear) or "hex8i" (hex8 with incompatible modes: no shear locking
-        in bending, about 1.5x the cost per solve; fem.element.ELEMENTS).
+        in bending, 1.6-4.7x the CPU per solve on the experiment beam; fem.element.ELEMENTS).
     linear_solver : "auto" (MKL Pardiso when available, else SuperLU), "pardiso", "splu".
     """
 

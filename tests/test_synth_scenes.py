@@ -122,3 +122,17 @@ def test_kinematic_effects_change_the_truth_by_their_stated_amount():
     assert 0.3 < np.abs(slip.pins - base.pins).max() < 3.0
     with pytest.raises(InputError):
         kinematic_truth(scene_from_name("experiment-beam", effects={"gravity": 1.0}))
+
+
+def test_the_truth_element_can_be_chosen_and_a_bad_one_is_refused():
+    """``--set truth_element=hex8i``: the FE truth is solved on hex8 with incompatible
+    modes (a truth that converges faster across a wide beam's width)."""
+    from data_synth.scenes import apply_overrides
+    from data_synth.truth import problem_from_scene
+
+    scene = scene_from_name("experiment-beam")
+    assert problem_from_scene(scene).element == "hex8"
+    assert problem_from_scene(apply_overrides(scene, {"truth_element": "hex8i"})).element \
+        == "hex8i"
+    with pytest.raises(InputError, match="element 'hex27': use one of hex8, hex8i"):
+        problem_from_scene(apply_overrides(scene, {"truth_element": "hex27"}))

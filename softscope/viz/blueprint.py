@@ -55,17 +55,23 @@ def blueprint(cameras: Sequence[str] = ("left", "right"),
                      row_shares=[2, 2, 1]),
         column_shares=[2, 3, 2], name="Run")
 
+    import inspect
+
+    # "fill the view" is a TensorView argument up to rerun 0.46; 0.47 no longer has it (a
+    # fresh install gets 0.47: without this the blueprint raised TypeError)
+    fill = ({"view_fit": "Fill"} if "view_fit" in
+            inspect.signature(rrb.TensorView.__init__).parameters else {})
     maps = []
     for fit, label in (("base", "before the diagnosis"), ("final", "after")):
         maps.append(rrb.TensorView(
             origin=paths.residual_norm_map(fit), name=f"|residual|/sigma per pin x frame, {label}",
-            view_fit="Fill", scalar_mapping=rrb.TensorScalarMapping(colormap="Magma",
-                                                                    mag_filter="Nearest")))
+            scalar_mapping=rrb.TensorScalarMapping(colormap="Magma", mag_filter="Nearest"),
+            **fill))
     for fit, label in (("base", "before"), ("final", "after")):
         maps.append(rrb.TensorView(
             origin=paths.residual_map(fit), name=f"residual/sigma (pin, frame, axis), {label}",
-            view_fit="Fill", scalar_mapping=rrb.TensorScalarMapping(colormap="CyanToYellow",
-                                                                    mag_filter="Nearest")))
+            scalar_mapping=rrb.TensorScalarMapping(colormap="CyanToYellow",
+                                                   mag_filter="Nearest"), **fill))
     arrows = rrb.Spatial3DView(
         origin=paths.WORLD, name="residual vectors (observed -> simulated)",
         contents=[paths.OBSERVED_PINS, f"{paths.RESIDUAL_ARROWS}/**",
