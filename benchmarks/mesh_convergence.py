@@ -3,8 +3,8 @@
 The experiment beam (data_synth's default scene: 100 x 25 x 3 mm, both ends clamped, a
 pusher lifts the centre 30 mm, a 0.1 mm film E_a = 1.2e8 Pa under x in [30, 70]) at the
 truth's parameters, 45 frames at 15 fps. For each mesh (``NX,NY,NZ``, with ``:gA`` for
-cells graded ``A`` along x, ``fem.forward.BeamProblem.grading``, and ``:i`` for the hex8i
-element, ``BeamProblem.element``) it prints:
+cells graded ``A`` along x, ``fem.forward.BeamProblem.grading``, ``:i`` for the hex8i
+element, ``BeamProblem.element``, ``:zB`` for a node plane at height B mm) it prints:
 
 * the pins' rms distance (um, over frames, pins and axes) and the force's largest
   difference (N) from the reference mesh;
@@ -47,10 +47,12 @@ STEPS = (("E_b", "log", 0.01), ("E_a", "log", 0.05), ("C_x", "lin", 0.1),
          ("W_x", "lin", 0.1), ("C_z", "lin", 0.05))
 
 
-def parse_mesh(text: str) -> tuple[tuple[int, int, int], float, str]:
-    """``NX,NY,NZ`` with optional suffixes ``:gA`` (grading A) and ``:i`` (hex8i)."""
+def parse_mesh(text: str) -> tuple[tuple[int, int, int], float, str, tuple[float, ...]]:
+    """``NX,NY,NZ`` with optional suffixes ``:gA`` (grading A), ``:i`` (hex8i) and ``:zB``
+    (a node plane at height B mm, e.g. just above the film; a cell layer more if no plane
+    is near)."""
     cells, *opts = text.split(":")
-    grade, element = 0.0, "hex8"
+    grade, element, zb = 0.0, "hex8", ()
     try:
         mesh = tuple(int(v) for v in cells.split(","))
         for o in opts:
@@ -58,13 +60,15 @@ def parse_mesh(text: str) -> tuple[tuple[int, int, int], float, str]:
                 element = "hex8i"
             elif o.startswith("g"):
                 grade = float(o[1:])
+            elif o.startswith("z"):
+                zb = zb + (float(o[1:]),)
             else:
                 raise ValueError(o)
     except ValueError:
         mesh = ()
     if len(mesh) != 3 or min(mesh) < 1:
-        raise SystemExit(f"mesh {text!r}: expected NX,NY,NZ[:gA][:i]")
-    return mesh, grade, element  # type: ignore[return-value]
+        raise SystemExit(f"mesh {text!r}: expected NX,NY,NZ[:gA][:i][:zB]")
+    return mesh, grade, element, zb  # type: ignore[return-value]
 
 
 def model(text: str):
@@ -72,10 +76,11 @@ def model(text: str):
     from data_synth.truth import problem_from_scene
     from fem.forward import ForwardModel
 
-    mesh, grade, element = parse_mesh(text)
+    mesh, grade, element, zb = parse_mesh(text)
     scene = scene_from_name("experiment-beam", {"fps": 15})
-    return ForwardModel(dataclasses.replace(problem_from_scene(scene, mesh), grading=grade,
-                                            element=element))
+    p = problem_from_scene(scene, mesh)
+    return ForwardModel(dataclasses.replace(p, grading=grade, element=element,
+                                            z_breaks=tuple(p.z_breaks) + zb))
 
 
 def solve(text: str, cache: Path, params: dict | None = None, tag: str = "") -> np.ndarray:

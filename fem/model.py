@@ -247,7 +247,8 @@ class Model:
     density : kg/m^3 (used by gravity and by dynamics).
     quadrature : Gauss order per direction (2 = 8 points per cell).
     element : "hex8" (trilinear) or "hex8i" (hex8 with incompatible modes: no shear locking
-        in bending, 1.6-4.7x the CPU per solve on the experiment beam; fem.element.ELEMENTS).
+        in bending, 1.4-4.7x the CPU per solve on the experiment beam; experimental: it
+        fails to converge on flat cells holding a film; fem.element.ELEMENTS).
     linear_solver : "auto" (MKL Pardiso when available, else SuperLU), "pardiso", "splu".
     """
 
@@ -620,47 +621,57 @@ class Model:
                 out[1][pos] += Km
             return out
 
-        try:
+        def solve(alpha, pg):
             fe, Ke, new_state, aux = cells(alpha)
-        except _StepFailed:
-            # the estimate inverts a cell (after a cut-back or a long extrapolation): start
-            # the modes again from zero, the plain hex8 (admissible where u is)
-            alpha = np.zeros((Cn, 3, 3))
-            fe, Ke, new_state, aux = cells(alpha)
-        # local Newton steps on the modes of the cells not yet converged (each step halved
-        # while it inverts a cell); rate-independent: only those cells are evaluated again
-        partial = new_state is None
-        for _ in range(self.IM_MAX_STEPS):
-            fa = fe[:, 24:]
-            lim = self.IM_TOL * max(np.abs(fe[:, :24]).max(), 1e-300)
-            bad = np.flatnonzero(np.abs(fa).max(axis=1) > lim)
-            if bad.size == 0:
-                break
-            da = np.linalg.solve(Ke[bad, 24:, 24:], -fa[bad, :, None]).reshape(-1, 3, 3)
-            if not np.all(np.isfinite(da)):
-                raise _StepFailed("singular incompatible-mode block")
-            for _ in range(5):
-                trial = alpha.copy()
-                trial[bad] += da
-                try:
-                    if partial:
-                        # (the consistent pressure in K_aa: the exact Newton step on f_a)
-                        fb, Kb, _, ab = cells(trial[bad], bad, None)
-                        fe[bad], Ke[bad] = fb, Kb
-                        if aux is not None:
-                            aux[0][bad], aux[1][bad] = ab
-                    else:
-                        fe, Ke, new_state, aux = cells(trial)
-                    alpha = trial
+            # local Newton steps on the modes of the cells not yet converged (each step halved
+            # while it inverts a cell); rate-independent: only those cells are evaluated again
+            partial = new_state is None
+            for _ in range(self.IM_MAX_STEPS):
+                fa = fe[:, 24:]
+                lim = self.IM_TOL * max(np.abs(fe[:, :24]).max(), 1e-300)
+                bad = np.flatnonzero(np.abs(fa).max(axis=1) > lim)
+                if bad.size == 0:
                     break
-                except _StepFailed:
-                    da = 0.5 * da
+                da = np.linalg.solve(Ke[bad, 24:, 24:], -fa[bad, :, None]).reshape(-1, 3, 3)
+                if not np.all(np.isfinite(da)):
+                    raise _StepFailed("singular incompatible-mode block")
+                for _ in range(5):
+                    trial = alpha.copy()
+                    trial[bad] += da
+                    try:
+                        if partial:
+                            fb, Kb, _, ab = cells(trial[bad], bad, pg)
+                            fe[bad], Ke[bad] = fb, Kb
+                            if aux is not None:
+                                aux[0][bad], aux[1][bad] = ab
+                        else:
+                            fe, Ke, new_state, aux = cells(trial)
+                        alpha = trial
+                        break
+                    except _StepFailed:
+                        da = 0.5 * da
+                else:
+                    raise _StepFailed("element inversion (det F <= 0) in the incompatible modes")
+                if np.abs(da).max() <= 1e-13 * self._length:
+                    break  # round-off level (e.g. the stress-free state, where f_u = 0)
             else:
-                raise _StepFailed("element inversion (det F <= 0) in the incompatible modes")
-            if np.abs(da).max() <= 1e-13 * self._length:
-                break  # round-off level (e.g. the stress-free state, where f_u = 0)
+                raise _StepFailed("the incompatible modes did not converge")
+            return alpha, fe, Ke, new_state, aux
+
+        # first from the estimate with the three-field pressure in K_aa (as the cells'
+        # tangents); if that inverts a cell or does not converge, with the consistent
+        # pressure in K_aa (the exact Newton step on f_a; the cells' tangents then mix two
+        # pressures, slower globally); last from zero, the plain hex8 (admissible where u
+        # is: the estimate is linearised from the last evaluation, which may have been a far
+        # trial state before a cut-back)
+        for a0, pg in ((alpha, p_geo), (alpha, None), (np.zeros((Cn, 3, 3)), None)):
+            try:
+                alpha, fe, Ke, new_state, aux = solve(a0, pg)
+                break
+            except _StepFailed as exc:
+                failure = exc
         else:
-            raise _StepFailed("the incompatible modes did not converge")
+            raise failure
         fc = np.empty((Cn, 24))
         Kc = np.empty((Cn, 24, 24))
         gc = np.empty((Cn, 24))

@@ -265,9 +265,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "uniform ones)")
     p.add_argument("--element", choices=("hex8", "hex8i"),
                    help="the FE element: hex8, or hex8i = hex8 with incompatible modes, "
-                   "which does not lock in bending (1.6-4.7x the CPU per simulation; pays "
-                   "with 6 cells through the experiment beam's thickness, not 3; default: "
-                   "[inversion] element, else hex8)")
+                   "which does not lock in bending (experimental; 1.4-4.7x the CPU per "
+                   "simulation; pays with 6 cells through the experiment beam's thickness, "
+                   "not 3; default: [inversion] element, else hex8)")
     p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
                    help="how a cell partly inside the inclusion mixes the two moduli "
                    "(default: the FE model's, geometric)")
