@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -294,6 +294,9 @@ class Inversion(_Strict):
     #: the FE element: "hex8", or "hex8i" (hex8 with incompatible modes: no locking in
     #: bending across a wide beam; see fem.element.ELEMENTS)
     element: Literal["hex8", "hex8i"] = "hex8"
+    #: extra node planes through the thickness, heights in mm above the bottom face (e.g.
+    #: [0.3]: a thin layer of cells just above a bottom film; docs/fe_inversion.md)
+    z_planes: list[Annotated[float, Field(gt=0)]] = []
 
 
 class Diagnosis(_Strict):
@@ -593,7 +596,8 @@ class Experiment(_Strict):
 
     def to_problem(self, mesh: tuple[int, int, int] | None = None, levels: int = 32,
                    defaults: dict[str, float] | None = None, grading: float | None = None,
-                   element: str | None = None):
+                   element: str | None = None,
+                   z_planes: Sequence[float] | None = None):
         """The FE problem of the experiment.
 
         Parameters
@@ -604,6 +608,8 @@ class Experiment(_Strict):
             ends (``BeamProblem.grading``; default: the file's ``[inversion] grading``).
         element : "hex8" or "hex8i" (``BeamProblem.element``; default: the file's
             ``[inversion] element``).
+        z_planes : extra node planes through the thickness, mm above the bottom face
+            (default: the file's ``[inversion] z_planes``).
         defaults : extra parameter values (override ``[[known]]``, the inclusion geometry,
             the unknowns' starting values, nu from the material).
 
@@ -618,6 +624,13 @@ class Experiment(_Strict):
         s = self.specimen
         sup, lifted = self.supports()
         kind, inc, zb = self.inclusion()
+        extra = list(self.inversion.z_planes if z_planes is None else z_planes)
+        for z in extra:
+            if not (np.isfinite(z) and 0 < z < s.thickness_mm):
+                raise InputError(f"z plane {z} mm is not inside the specimen's thickness "
+                                 f"(0, {s.thickness_mm}) mm ([inversion] z_planes or "
+                                 "--z-planes)")
+        zb = sorted(set(map(float, zb)) | set(map(float, extra)))
         d: dict[str, float] = {}
         # an unknown's geometric mean (log) or midpoint is only a placeholder default: the
         # inversion always passes it

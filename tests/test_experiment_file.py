@@ -200,3 +200,24 @@ def test_known_values_and_load_errors(written, tmp_path):
     bad.write_text("[specimen\nlength_mm = 3")
     with pytest.raises(InputError, match="bad.toml: not a valid TOML file"):
         load_experiment(bad)
+
+
+def test_inversion_z_planes_reach_the_fe_problem(written):
+    """``[inversion] z_planes``: extra node planes through the thickness (a thin layer of
+    cells above a bottom film), merged with the inclusion's own; one outside the specimen
+    is refused, in the file and as the CLI's override."""
+    doc = _doc(written, "experiment-beam")
+    base = parse_experiment(doc, "exp.toml").to_problem(mesh=(10, 2, 3))
+    doc.setdefault("inversion", {})["z_planes"] = [0.3]
+    exp = parse_experiment(doc, "exp.toml")
+    p = exp.to_problem(mesh=(10, 2, 3))
+    assert p.z_breaks == tuple(sorted(set(base.z_breaks) | {0.3}))
+    assert exp.to_problem(mesh=(10, 2, 3), z_planes=()).z_breaks == base.z_breaks
+    from fem.forward import ForwardModel
+
+    zs = np.unique(ForwardModel(p).mesh().points[:, 2])
+    assert np.isclose(zs, 0.3).any() and len(zs) == 5       # 3 layers + the plane
+    with pytest.raises(InputError, match="z plane 3.5 mm is not inside"):
+        exp.to_problem(mesh=(10, 2, 3), z_planes=(3.5,))
+    doc["inversion"]["z_planes"] = [-1.0]
+    _fails(doc, "inversion.z_planes[0]:", "greater than 0")

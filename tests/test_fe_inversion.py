@@ -416,6 +416,24 @@ def test_invert_element_is_recorded_and_a_resume_must_keep_it(cli_case, cli_run,
     assert "invalid choice: 'hex20'" in capsys.readouterr().err
 
 
+def test_invert_z_planes_are_recorded_and_a_resume_must_keep_them(cli_case, cli_run,
+                                                                  capsys):
+    """``--z-planes``: the extra node planes are in result.json's model; a resume that adds
+    one is refused (another model); a plane outside the specimen or a non-number is a
+    one-line error."""
+    from softscope.cli import main
+
+    d = cli_case[0]
+    assert cli_run["model"]["z_planes"] == []
+    args = _resumed_copy(d, "inv_zp")
+    assert main(args + ["--resume", "--z-planes", "0.5"]) == 2
+    assert "was written by a different run: field 'model'" in capsys.readouterr().err
+    for bad, msg in (("7", "z plane 7.0 mm is not inside the specimen's thickness"),
+                     ("a,b", "--z-planes 'a,b': expected heights in mm")):
+        assert main(args + ["--resume", "--z-planes", bad]) == 2
+        assert msg in capsys.readouterr().err
+
+
 def test_invert_command_input_errors_name_the_file_and_line(cli_case, tmp_path, capsys):
     from softscope.cli import main
 

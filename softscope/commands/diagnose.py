@@ -450,9 +450,14 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     element = model_doc.get("element")
     if element is not None and element not in ("hex8", "hex8i"):
         raise InputError(f"{fit}: model.element must be hex8 or hex8i, got {element!r}")
+    # the fit's own extra node planes through the thickness (the file's, for an older run)
+    zb = model_doc.get("z_planes")
+    if zb is not None and not (isinstance(zb, list) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in zb)):
+        raise InputError(f"{fit}: model.z_planes must be a list of heights in mm, got {zb!r}")
     problem = exp.to_problem(mesh=mesh, levels=levels,
                              grading=None if grading is None else float(grading),
-                             element=element)
+                             element=element, z_planes=zb)
     fm_meshes = _fine_meshes(fine_mesh, problem.mesh)
     import dataclasses
 

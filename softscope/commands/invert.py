@@ -32,7 +32,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -268,6 +268,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "which does not lock in bending (experimental; 1.4-4.7x the CPU per "
                    "simulation; pays with 6 cells through the experiment beam's thickness, "
                    "not 3; default: [inversion] element, else hex8)")
+    p.add_argument("--z-planes", metavar="Z[,Z...]",
+                   help="extra node planes through the thickness, mm above the bottom face "
+                   "(default: [inversion] z_planes; 0.3 puts a thin layer of cells just "
+                   "above the experiment beam's film: 100,16,4 graded 3 with it is the best "
+                   "mesh for its cost measured there)")
     p.add_argument("--blend", choices=("geometric", "voigt", "reuss"),
                    help="how a cell partly inside the inclusion mixes the two moduli "
                    "(default: the FE model's, geometric)")
@@ -451,6 +456,19 @@ def _mesh(text: str | None, option: str = "--mesh", auto: bool = False
     return m  # type: ignore[return-value]
 
 
+def _z_planes(text: str | None) -> tuple[float, ...] | None:
+    if not text:
+        return None
+    try:
+        z = tuple(float(v) for v in text.split(","))
+        if not all(math.isfinite(v) for v in z):
+            raise ValueError
+    except ValueError:
+        raise InputError(f"--z-planes {text!r}: expected heights in mm, e.g. 0.3 or "
+                         "0.3,1.5") from None
+    return z
+
+
 # --------------------------------------------------------------------------- the command
 def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            force: str | Path | None = None, workers: int = 2, scheduler: str | None = None,
@@ -462,7 +480,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            check_mesh: tuple[int, int, int] | str | None = None,
            frame: str = "auto",
            refine_mesh: tuple[int, int, int] | str | None = None,
-           grading: float | None = None, element: str | None = None) -> dict[str, Any]:
+           grading: float | None = None, element: str | None = None,
+           z_planes: Sequence[float] | None = None) -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
@@ -517,7 +536,9 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     if resume and not journal.exists():
         raise InputError(f"--resume: no journal {journal} to resume")
     out.mkdir(parents=True, exist_ok=True)
-    problem = exp.to_problem(mesh=mesh, levels=levels, grading=grading, element=element)
+    problem = exp.to_problem(mesh=mesh, levels=levels, grading=grading, element=element,
+                             z_planes=z_planes)
+    z_planes = [float(z) for z in (exp.inversion.z_planes if z_planes is None else z_planes)]
     if blend is not None:
         import dataclasses
 
@@ -546,7 +567,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         check_mesh = tuple(2 * int(n) for n in problem.mesh)    # type: ignore[assignment]
     if check_mesh is not None:
         cp = exp.to_problem(mesh=check_mesh, levels=levels, grading=problem.grading,
-                            element=problem.element)
+                            element=problem.element, z_planes=z_planes)
         if cp.mesh == problem.mesh:
             raise InputError(f"{flag} {','.join(map(str, check_mesh))} is the "
                              "inversion's own mesh: give a finer one")
@@ -574,7 +595,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                        "material": problem.material, "inclusion": problem.inclusion,
                        # (absent = hex8: journals written before the choice existed)
                        **({} if problem.element == "hex8" else
-                          {"element": problem.element})}})
+                          {"element": problem.element}),
+                       **({} if not z_planes else {"z_planes": z_planes})}})
     wall = time.time() - t0
     frame_doc = {"rule": rule, "why": rule_why, "actuator_x_mm": act_x}
     if isinstance(model, TrackedFrameModel):
@@ -616,7 +638,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         "model": {"mesh": list(problem.mesh), "levels": levels,
                   "material": problem.material, "inclusion": problem.inclusion,
                   "blend": problem.blend, "grading": problem.grading,
-                  "element": problem.element,
+                  "element": problem.element, "z_planes": z_planes,
+                  "z_breaks": list(problem.z_breaks),
                   "check_mesh": None if check is None else list(check.problem.mesh),
                   "refined_on_check_mesh": bool(check_steps),
                   "frame": frame_doc, "pin_height_mm": float(exp.pins.height_mm or 0.0),
@@ -675,7 +698,8 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
                      check_mesh=_mesh(args.check_mesh, "--check-mesh", auto=True),
                      frame=args.frame,
                      refine_mesh=_mesh(args.refine_mesh, "--refine-mesh", auto=True),
-                     grading=args.grading, element=args.element)
+                     grading=args.grading, element=args.element,
+                     z_planes=_z_planes(args.z_planes))
     finally:
         bar.close()
     text = (doc["summary"] + f"\nwrote {Path(args.out) / RESULT} and "
