@@ -180,6 +180,17 @@ def _inv3(f, out):
     return det
 
 
+@njit(cache=True, inline="always")
+def _cell_F(u_e, dNdX, c, q, F):
+    """F = I + sum_a u_a (x) grad N_a of cell c at point q, into F (3, 3)."""
+    for i in range(3):
+        for J in range(3):
+            acc = 1.0 if i == J else 0.0
+            for a in range(dNdX.shape[2]):
+                acc += u_e[c, a, i] * dNdX[c, q, a, J]
+            F[i, J] = acc
+
+
 @njit(cache=True, fastmath=True)
 def neo_hooke_mixed(u_e, dNdX, dV, volume, mu, bulk, p_geo, fe, Ke, g_out, theta_out,
                     jmin_out, want_K, index, data, keep_Ke, visco, H, gxi, Siso_out, kstab):
@@ -228,21 +239,11 @@ def neo_hooke_mixed(u_e, dNdX, dV, volume, mu, bulk, p_geo, fe, Ke, g_out, theta
         if ks > 0.0:
             v0 = 0.0
             for q in range(Q):
-                for i in range(3):
-                    for J in range(3):
-                        acc = 1.0 if i == J else 0.0
-                        for a in range(NN):
-                            acc += u_e[c, a, i] * dNdX[c, q, a, J]
-                        F[i, J] = acc
+                _cell_F(u_e, dNdX, c, q, F)
                 v0 += _inv3(F, Fi) * dV[c, q]
             theta0 = v0 / volume[c]
         for q in range(Q):
-            for i in range(3):
-                for J in range(3):
-                    acc = 1.0 if i == J else 0.0
-                    for a in range(NN):
-                        acc += u_e[c, a, i] * dNdX[c, q, a, J]
-                    F[i, J] = acc
+            _cell_F(u_e, dNdX, c, q, F)
             det = _inv3(F, Fi)
             if det < jmin:
                 jmin = det

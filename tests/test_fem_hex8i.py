@@ -1,6 +1,7 @@
-"""The hex8 with incompatible modes (``element="hex8i"``): patch test, no spurious modes,
-bending without locking (against hex8 on far finer meshes and against FElupe), and the
-physics the diagnosis needs (gravity, viscoelasticity, springs, a membrane) on it."""
+"""The hex8 with incompatible modes (``element="hex8i"``): no spurious modes, bending
+without locking (against hex8 on far finer meshes and against FElupe), and the physics the
+diagnosis needs (gravity, viscoelasticity, springs, a membrane) on it. (The patch test is
+test_fem_verification's, on both elements.)"""
 
 from __future__ import annotations
 
@@ -11,43 +12,21 @@ import numpy as np
 import pytest
 
 from fem import History, Model, NeoHookean, box_mesh
-from fem.materials import CompressibleNeoHookean, SaintVenantKirchhoff, Viscoelastic
+from fem.materials import CompressibleNeoHookean, Viscoelastic
 from fem.mesh import Mesh
 from fem.regions import Box
 from softscope.errors import InputError
 
+try:
+    from tests.test_fem_verification import distorted_box
+except ImportError:  # pytest's rootdir-less import mode
+    from test_fem_verification import distorted_box
+
 REF = Path(__file__).parent / "data" / "reference_fe"
 
 
-def _distorted_box(seed=0, n=3):
-    mesh = box_mesh(2, 2, 2, n, n, n)
-    pts = mesh.points.copy()
-    interior = np.all((pts > 1e-9) & (pts < 2 - 1e-9), axis=1)
-    pts[interior] += 0.12 * np.random.default_rng(seed).uniform(-1, 1, (interior.sum(), 3))
-    return Mesh(pts, mesh.cells, mesh.node_sets)
-
-
-@pytest.mark.parametrize("material", [NeoHookean(), CompressibleNeoHookean(nu=0.3),
-                                      SaintVenantKirchhoff(nu=0.3)],
-                         ids=lambda m: type(m).__name__)
-def test_patch_test_affine_motion_on_a_distorted_mesh(material):
-    """An affine boundary motion gives the affine field inside, with the modes at zero
-    (their gradients integrate to zero over any cell: Taylor's correction)."""
-    mesh = _distorted_box()
-    Fh = np.array([[1.2, 0.1, 0.0], [0.05, 0.9, 0.02], [0.0, -0.03, 0.95]])
-    m = Model(mesh, material, E=1e4, element="hex8i")
-    bnd = np.unique(np.concatenate([mesh.node_sets[k] for k in
-                                    ("x0", "x1", "y0", "y1", "z0", "z1")]))
-    target = mesh.points @ (Fh - np.eye(3)).T
-    for n in bnd:
-        m.prescribe([n], *target[n], history=History.ramp())
-    sol = m.solve_static([0.5, 1.0])
-    np.testing.assert_allclose(sol.u[-1], target, atol=1e-9)
-    assert np.abs(m._im_last[1]).max() < 1e-9
-
-
 def _rest_stiffness(element, material, seed=3):
-    mesh = _distorted_box(seed, n=1)
+    mesh = distorted_box(seed, n=1)
     pts = mesh.points + 0.1 * np.random.default_rng(seed).uniform(-1, 1, mesh.points.shape)
     m = Model(Mesh(pts, mesh.cells, mesh.node_sets), material, E=1e6, element=element)
     pat = m._pattern(np.zeros(24, dtype=bool))

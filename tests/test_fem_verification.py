@@ -38,8 +38,9 @@ def paper_beam(E_b=1e3, E_a=1e6, mesh=(20, 6, 4), material=None):
 
 
 # ---------------------------------------------------------------------- invariants
-def _distorted_box(seed=0):
-    mesh = box_mesh(2, 2, 2, 3, 3, 3)
+def distorted_box(seed=0, n=3):
+    """A 2 mm cube of n^3 cells whose interior nodes are moved at random (0.12 mm)."""
+    mesh = box_mesh(2, 2, 2, n, n, n)
     pts = mesh.points.copy()
     interior = np.all((pts > 1e-9) & (pts < 2 - 1e-9), axis=1)
     pts[interior] += 0.12 * np.random.default_rng(seed).uniform(-1, 1, (interior.sum(), 3))
@@ -49,11 +50,14 @@ def _distorted_box(seed=0):
 @pytest.mark.parametrize("material", [NeoHookean(), CompressibleNeoHookean(nu=0.3),
                                       SaintVenantKirchhoff(nu=0.3)],
                          ids=lambda m: type(m).__name__)
-def test_patch_test_homogeneous_deformation(material):
-    """An affine boundary motion on a distorted mesh gives the affine field inside."""
-    mesh = _distorted_box()
+@pytest.mark.parametrize("element", ["hex8", "hex8i"])
+def test_patch_test_homogeneous_deformation(material, element):
+    """An affine boundary motion on a distorted mesh gives the affine field inside; on
+    hex8i with its incompatible modes at zero (their gradients integrate to zero over any
+    cell: Taylor's correction)."""
+    mesh = distorted_box()
     Fh = np.array([[1.2, 0.1, 0.0], [0.05, 0.9, 0.02], [0.0, -0.03, 0.95]])
-    m = Model(mesh, material, E=1e4)
+    m = Model(mesh, material, E=1e4, element=element)
     bnd = np.unique(np.concatenate([mesh.node_sets[k] for k in
                                     ("x0", "x1", "y0", "y1", "z0", "z1")]))
     target = mesh.points @ (Fh - np.eye(3)).T
@@ -61,6 +65,8 @@ def test_patch_test_homogeneous_deformation(material):
         m.prescribe([n], *target[n], history=History.ramp())
     sol = m.solve_static([0.5, 1.0])
     np.testing.assert_allclose(sol.u[-1], target, atol=1e-9)
+    if element == "hex8i":
+        assert np.abs(m._im_last[1]).max() < 1e-9
 
 
 def test_rigid_rotation_gives_zero_stress_and_residual():
