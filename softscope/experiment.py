@@ -291,8 +291,8 @@ class Inversion(_Strict):
     #: cells along x graded towards the supports' edges and the inclusion's ends: about
     #: 1 + grading times smaller there (0: uniform; see fem.forward.BeamProblem)
     grading: Annotated[float, Field(ge=0, le=50)] = 0.0
-    #: the FE element: "hex8", or "hex8i" (hex8 with incompatible modes: no locking in
-    #: bending across a wide beam; see fem.element.ELEMENTS)
+    #: the FE element: "hex8", or "hex8i" (hex8 with incompatible modes: no shear locking
+    #: in bending; experimental, see fem.element.ELEMENTS and docs/fe_inversion.md)
     element: Literal["hex8", "hex8i"] = "hex8"
     #: extra node planes through the thickness, heights in mm above the bottom face (e.g.
     #: [0.3]: a thin layer of cells just above a bottom film; docs/fe_inversion.md)
