@@ -448,8 +448,13 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
                                 or not isinstance(grading, (int, float))):
         raise InputError(f"{fit}: model.grading must be a number, got {grading!r}")
     element = model_doc.get("element")
-    if element is not None and element not in ("hex8", "hex8i"):
-        raise InputError(f"{fit}: model.element must be hex8 or hex8i, got {element!r}")
+    if element is not None:
+        from fem.element import check_element
+
+        try:
+            check_element(element)
+        except InputError as exc:
+            raise InputError(f"{fit}: model.{exc}") from None
     # the fit's own extra node planes through the thickness (the file's, for an older run)
     zb = model_doc.get("z_planes")
     if zb is not None and not (isinstance(zb, list) and all(

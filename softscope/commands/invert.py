@@ -263,7 +263,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "[inversion] grading, else 0 = uniform; 3 makes 100 cells along the "
                    "experiment beam about as close to a model converged along x as 200 "
                    "uniform ones)")
-    p.add_argument("--element", choices=("hex8", "hex8i"),
+    from fem.element import ELEMENTS
+
+    p.add_argument("--element", choices=ELEMENTS,
                    help="the FE element: hex8, or hex8i = hex8 with incompatible modes, "
                    "which does not lock in bending (experimental; 1.4-4.7x the CPU per "
                    "simulation; pays with 6 cells through the experiment beam's thickness, "
@@ -506,8 +508,10 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     if grading is not None and not (np.isfinite(grading) and 0 <= grading <= 50):
         raise InputError(f"--grading must be a number in [0, 50] (0: uniform cells), got "
                          f"{grading}")
-    if element is not None and element not in ("hex8", "hex8i"):
-        raise InputError(f"--element {element!r}: use hex8 or hex8i")
+    if element is not None:
+        from fem.element import check_element
+
+        check_element(element)
     exp_path, obs_path = Path(experiment), Path(observed)
     exp = load_experiment(exp_path)
     y, s = read_trajectories(obs_path, exp, sigma_mm)
