@@ -5,11 +5,13 @@ data_synth renders the experiment beam with each pin a shaded ball of 0.9 mm rad
 0.9 mm above its material point along the surface normal (``pins.style = "sphere"``,
 ``pins.height_mm``), the FE truth on 100 x 10 x 4 with the membrane; the experiment file it
 writes declares ``[pins] height_mm = 0.9``. The tracker finds the heads' centres; the
-inversion (100 x 6 x 2 mesh) raises its simulated pins by the declared height along the
-deformed surface's normal. Measured: tracked points 0.901 mm above the surface along its
-normal (std 0.019 mm; on a 30-frame FE truth in the true cameras' frame 0.035 mm RMS off
-the heads' centres); E_b -0.15 %, E_a -2.3 %, reduced chi2 6.7 with the height declared;
-E_b +16 %, E_a -83 %, reduced chi2 944 without.
+inversion (the membrane beam's default mesh, 100 x 8 x 3) raises its simulated pins by the
+declared height along the deformed surface's normal. Measured: tracked points 0.901 mm
+above the surface along its normal (std 0.019 mm; on a 30-frame FE truth in the true
+cameras' frame 0.035 mm RMS off the heads' centres); on 100 x 6 x 2 (the mesh of the time),
+E_b -0.15 %, E_a -2.3 %, reduced chi2 6.7 with the height declared, E_b +16 %, E_a -83 %,
+reduced chi2 944 without. 100 x 6 x 2 with the film as a membrane (session 6) gives E_a
++9.6 %: the default mesh is needed here.
 """
 
 from __future__ import annotations

@@ -139,8 +139,9 @@ def test_fe_truth_occluded_pin_resumes_with_its_id(fe, tmp_path):
     back = np.isfinite(res.X[after:after + 2, pin, 0])
     assert back.any()
     f = after + int(np.argmax(back))
-    d = np.linalg.norm(res.uv[0, f] - proj[f], axis=1)
-    assert int(np.argmin(d)) == pin and d[pin] < 0.5
+    # the detection that came back under the pin's ID is that pin: nearest its true image
+    d = np.linalg.norm(res.uv[0, f, pin] - proj[f], axis=1)
+    assert int(np.argmin(d)) == pin and d[pin] < 0.5, d
     frac, swaps = _ids(res, truth)
     assert swaps == 0 and frac >= 0.999 - n / (2 * proj.shape[0] * proj.shape[1])
 

@@ -69,6 +69,30 @@ def test_gaussian_model_is_worse_than_the_disc_model_on_discs():
     assert errs["disc"] < errs["gaussian"]
 
 
+
+def test_shading_across_a_pin_scales_its_contrast_and_does_not_pull_its_centre():
+    """A pin on a curved, lit surface: the shading varies across it (here by up to 20 %
+    over a pin's patch) and multiplies the pin's contrast with the background's
+    brightness. A plane added to a constant-contrast disc puts the centre towards the
+    brighter side (measured 0.023 px rms, 0.05 px at worst); the plane that multiplies
+    both (the default) does not (0.010 px, the noise's share)."""
+    truth = _row(seed=0)
+    img = _discs(truth, 3.0, noise=0.0)
+    u = np.arange(img.shape[1])[None, :]
+    v = np.arange(img.shape[0])[:, None]
+    shade = 1.0 + 0.2 * np.sin(2 * np.pi * u / 60.0) * np.cos(2 * np.pi * v / 90.0)
+    img = img * shade + np.random.default_rng(0).normal(0, 1.0, img.shape)
+    rms = {}
+    for shading in (False, True):
+        d = detect(img.astype(np.float32), DetectorConfig(radius_px=3.0, polarity="dark",
+                                                          shading=shading))
+        assert len(d) == len(truth)
+        d = d.subset(np.argsort(d.uv[:, 0]))
+        rms[shading] = float(np.sqrt(np.mean((d.uv - truth) ** 2)))
+    assert rms[True] < 0.015, rms
+    assert rms[False] > 1.7 * rms[True], rms
+
+
 # --------------------------------------------------------------------------- registration
 def _beam(lift: float, sag: float = 0.0, n: int = 19) -> tuple[np.ndarray, np.ndarray]:
     """Material coordinates and deformed positions of pins on a clamped-clamped beam."""

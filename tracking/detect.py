@@ -79,6 +79,10 @@ class DetectorConfig:
     model_sigma_px : floor added (in quadrature) to every centre's standard deviation: what
         the model cannot know (rendering/sensor sampling, print quality of the pins). 0.015 px
         is what noise-free renders at 6x6 supersampling show.
+    shading : the disc model's tilted plane multiplies the pin and its background (True,
+        the default: a pin on a curved, lit surface is shaded across its width, and its
+        contrast with it) or adds to them (False: constant contrast; 0.02-0.04 px of bias
+        towards the brighter side where the surface curves hard).
     """
 
     radius_px: float | None = None
@@ -87,6 +91,7 @@ class DetectorConfig:
     model: str = "disc"
     iterations: int = 12
     model_sigma_px: float = 0.015
+    shading: bool = True
 
 
 # --------------------------------------------------------------------------- seeds
@@ -177,9 +182,12 @@ def _crop(image: np.ndarray, roi: tuple[int, int, int, int] | None
 
 
 @njit(cache=True, nogil=True)
-def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
+def _disc_model(th, X, Y, F, J, want_j=True, shade=False):  # pragma: no cover - numba
     """Blurred elliptical disc on a tilted-plane (10 parameters) or quadratic (13)
-    background; fills F (m,) and, if ``want_j``, J (m, len(th))."""
+    background. With ``shade`` the plane multiplies the disc and its background (shading
+    across a pin on a curved, lit surface scales its contrast as well: an additive plane
+    leaves the contrast constant and pulls the centre to the brighter side); the
+    quadratic terms stay additive. Fills F (m,) and, if ``want_j``, J (m, len(th))."""
     m = X.shape[0]
     cx, cy, A11, A12, A22, aa, bb, lk, gxp, gyp = th[0], th[1], th[2], th[3], th[4], \
         th[5], th[6], th[7], th[8], th[9]
@@ -217,7 +225,16 @@ def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
         inv_n = 1.0 / nrm
         xs = X[i] / half
         ys = Y[i] / half
-        F[i] = bb + aa * S + gxp * xs + gyp * ys + qxx * xs * xs + qxy * xs * ys + qyy * ys * ys
+        if shade:
+            sh = 1.0 + gxp * xs + gyp * ys
+            base = bb + aa * S
+            F[i] = base * sh + qxx * xs * xs + qxy * xs * ys + qyy * ys * ys
+        else:
+            sh = 1.0
+            base = 1.0
+            F[i] = bb + aa * S + gxp * xs + gyp * ys + qxx * xs * xs + qxy * xs * ys \
+                + qyy * ys * ys
+        am = aa * sh
         if not want_j:
             continue
         # parameters cx cy A11 A12 A22: dq and (dgx, dgy)
@@ -226,16 +243,16 @@ def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
         dq2, dgx2, dgy2 = dx * dx, dx, 0.0
         dq3, dgx3, dgy3 = 2.0 * dx * dy, dy, dx
         dq4, dgx4, dgy4 = dy * dy, 0.0, dy
-        J[i, 0] = aa * dS * (dq0 - dist * 4.0 * (gx * dgx0 + gy * dgy0) * inv_n) * inv_n
-        J[i, 1] = aa * dS * (dq1 - dist * 4.0 * (gx * dgx1 + gy * dgy1) * inv_n) * inv_n
-        J[i, 2] = aa * dS * (dq2 - dist * 4.0 * (gx * dgx2 + gy * dgy2) * inv_n) * inv_n
-        J[i, 3] = aa * dS * (dq3 - dist * 4.0 * (gx * dgx3 + gy * dgy3) * inv_n) * inv_n
-        J[i, 4] = aa * dS * (dq4 - dist * 4.0 * (gx * dgx4 + gy * dgy4) * inv_n) * inv_n
-        J[i, 5] = S
-        J[i, 6] = 1.0
-        J[i, 7] = aa * (-gz * z)
-        J[i, 8] = xs
-        J[i, 9] = ys
+        J[i, 0] = am * dS * (dq0 - dist * 4.0 * (gx * dgx0 + gy * dgy0) * inv_n) * inv_n
+        J[i, 1] = am * dS * (dq1 - dist * 4.0 * (gx * dgx1 + gy * dgy1) * inv_n) * inv_n
+        J[i, 2] = am * dS * (dq2 - dist * 4.0 * (gx * dgx2 + gy * dgy2) * inv_n) * inv_n
+        J[i, 3] = am * dS * (dq3 - dist * 4.0 * (gx * dgx3 + gy * dgy3) * inv_n) * inv_n
+        J[i, 4] = am * dS * (dq4 - dist * 4.0 * (gx * dgx4 + gy * dgy4) * inv_n) * inv_n
+        J[i, 5] = sh * S
+        J[i, 6] = sh
+        J[i, 7] = am * (-gz * z)
+        J[i, 8] = base * xs
+        J[i, 9] = base * ys
         if quad:
             J[i, 10] = xs * xs
             J[i, 11] = xs * ys
@@ -243,7 +260,7 @@ def _disc_model(th, X, Y, F, J, want_j=True):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
+def _lm_disc(Z, theta, X, Y, half, iterations, shade=False):  # pragma: no cover - numba
     """Per-pin robust Levenberg-Marquardt of the disc model (the same iteration as the
     Gaussian model's numpy path in :func:`fit_pins`, one pin at a time, compiled)."""
     n, m = Z.shape
@@ -263,7 +280,7 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
         lam = 1e-2
         for i in range(m):
             W[i] = 1.0
-        _disc_model(th, X, Y, F, J)
+        _disc_model(th, X, Y, F, J, True, shade)
         res = z - F
         for it in range(iterations):
             if it == 2 or it == 4:
@@ -293,7 +310,7 @@ def _lm_disc(Z, theta, X, Y, half, iterations):  # pragma: no cover - numba
                     or abs(trial[0]) > half or abs(trial[1]) > half):
                 ok = False
             if ok:
-                _disc_model(trial, X, Y, F2, J2, True)
+                _disc_model(trial, X, Y, F2, J2, True, shade)
                 cost2 = 0.0
                 for i in range(m):
                     r2 = z[i] - F2[i]
@@ -363,7 +380,8 @@ def _thin(shape: np.ndarray, ratio: float = 0.6) -> np.ndarray:
 def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: str = "bright",
              model: str = "disc", iterations: int = 12, model_sigma_px: float = 0.0,
              init_shape: np.ndarray | None = None,
-             quadratic: np.ndarray | bool | None = None) -> Detections:
+             quadratic: np.ndarray | bool | None = None,
+             shading: bool = True) -> Detections:
     """Fit the pin model around each seed (batched Levenberg-Marquardt).
 
     Parameters
@@ -375,6 +393,9 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
         e.g. each pin's fit in the previous frame (fewer iterations).
     quadratic : per seed (or for all), fit the disc on a quadratic background instead of a
         plane; None: for the seeds whose ``init_shape`` is a thin ellipse (axis ratio < 0.6).
+    shading : the plane of the disc model multiplies the disc and its background (the
+        shading of a pin on a curved, lit surface; no parameter more) instead of adding to
+        them.
     polarity : ``"bright"`` or ``"dark"``.
     model : ``"disc"`` or ``"gaussian"``.
 
@@ -424,6 +445,7 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
     # angle on the curved, tilted beam sits on shading that varies to second order across
     # its patch (a shading valley biased its plane-background fit by 0.1-1 px at full
     # lift); a round pin keeps the plane (3 parameters fewer: 15 % less centre noise)
+    shade = bool(shading)
     npar = 9 if gauss else 13
     theta = np.zeros((n, npar))
     theta[:, 0], theta[:, 1] = cx, cy
@@ -526,7 +548,7 @@ def fit_pins(image: np.ndarray, seeds: np.ndarray, radius_px: float, polarity: s
             if sel.any():
                 th_k, cov2[sel], cost[sel], wsum[sel] = _lm_disc(
                     np.ascontiguousarray(Z[sel]), np.ascontiguousarray(theta[sel, :k]),
-                    X.astype(float), Y.astype(float), float(half), int(iterations))
+                    X.astype(float), Y.astype(float), float(half), int(iterations), shade)
                 theta[sel, :k] = th_k
         cov_full = np.zeros((n, npar, npar))
         cov_full[:, :2, :2] = cov2
@@ -650,7 +672,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         if len(seeds) == 0:
             return Detections.empty()
     det = fit_pins(image, seeds, radius, pol, config.model, config.iterations,
-                   config.model_sigma_px)
+                   config.model_sigma_px, shading=config.shading)
     det = det.subset(det.ok)
     # Two seeds may converge on one pin: keep one.
     if len(det) > 1:

@@ -223,7 +223,8 @@ class PinTracker:
             resp = bandpass(sub, r / k)
             sig = noise_level(resp)
             for pol in pols:
-                det = detect(im, DetectorConfig(radius_px=r / k, polarity=pol, iterations=8),
+                det = detect(im, DetectorConfig(radius_px=r / k, polarity=pol, iterations=8,
+                                                shading=self.detector.shading),
                              roi=roi, max_seeds=4 * n + 20, noise=sig, response=resp)
                 if len(det) < n:
                     continue
@@ -393,7 +394,8 @@ class PinTracker:
                 # warm start from each pin's previous fit: fewer iterations suffice
                 det = fit_pins(image, seeds[cols], self.radius, self.polarity,
                                self.cfg_det.model, self.cfg_det.iterations,
-                               self.cfg_det.model_sigma_px, init_shape=self.shape[rows])
+                               self.cfg_det.model_sigma_px, init_shape=self.shape[rows],
+                               shading=self.cfg_det.shading)
                 # A warm start can slide into a wrong local minimum (a thin ellipse traded
                 # for a wide blurry one, the contrast dropping): such fits are redone from
                 # the cold start, which is kept unless it fits the pixels clearly worse
@@ -407,7 +409,8 @@ class PinTracker:
                         cold = fit_pins(image, seeds[cols[sus]], self.radius, self.polarity,
                                         self.cfg_det.model, self.cfg_det.iterations,
                                         self.cfg_det.model_sigma_px,
-                                        quadratic=_thin(self.shape[rows[sus]]))
+                                        quadratic=_thin(self.shape[rows[sus]]),
+                                        shading=self.cfg_det.shading)
                         better = cold.ok & (~det.ok[sus] | (cold.rms < 1.05 * det.rms[sus]))
                         det = _replace_rows(det, np.where(sus)[0][better], cold.subset(better))
                 tol = np.minimum((1 + self.config.radius_tolerance)
@@ -467,7 +470,8 @@ class PinTracker:
                             continue
                         alt = fit_pins(image, seeds[cand], self.radius, self.polarity,
                                        self.cfg_det.model, self.cfg_det.iterations,
-                                       self.cfg_det.model_sigma_px)
+                                       self.cfg_det.model_sigma_px,
+                                       shading=self.cfg_det.shading)
                         for m_, j in enumerate(cand):
                             if (alt.ok[m_] and 0.5 < alt.radius[m_] / r_med < 2.0
                                     and 0.5 < abs(alt.amplitude[m_]) / a_med < 2.0):
