@@ -15,7 +15,11 @@ element, ``BeamProblem.element``, ``:zB`` for a node plane at height B mm) it pr
   recording, (0.005, 0.027, 0.022) mm along (x, y, z); ``uniform``, 0.0126 mm on every
   coordinate; 0.02 N the load cell. E_a's bias is E_a*W_z's (the film's W_z is fixed).
   It leaves out the frame registration the inversion profiles: a yardstick of the model
-  error, not a forecast of a run.
+  error, not a forecast of a run. E_a*W_z's share is sensitive to the weights: on 100 x 8 x
+  3 graded 3 it is -2.2 % here, and -4.6 % in ``benchmarks/membrane_six.py --linearised``
+  (each pin weighted by its own tracked sigma, the registration profiled, the truth of a
+  rendered recording; -0.6 % there with this script's per-axis weights). For a forecast of
+  a run use that script, which fits as ``softscope invert`` does.
 
     python benchmarks/mesh_convergence.py [--reference 400,20,8] [--cache DIR]
         [--weights tracker|uniform] [--meshes 100,8,3 100,8,3:g3 100,8,3:g3:i ...]
