@@ -91,8 +91,8 @@ def linearised(exp_path: Path, csv: Path, truth: dict, a: argparse.Namespace
     ok = np.isfinite(y).all(-1)
 
     def sim(p: dict) -> tuple[np.ndarray, np.ndarray]:
-        out = m.model(p)
-        return m._registered(m.pins(out))[0], np.asarray(out["force"], float)
+        out = m(p)          # the pins as softscope invert fits them (roll rule, registration)
+        return np.asarray(out["pins"], float), np.asarray(out["force"], float)
 
     S0, F0 = sim(p0)
     cols = []
