@@ -63,7 +63,9 @@ class Support:
     kind: ``"clamp"`` (all components fixed), ``"lift"`` (uz follows the lift history; ux,
     uy fixed if ``hold_xy`` else free) or ``"symmetry"`` (ux = 0).
     faces: ``"all"`` (every node in the x-range, through the thickness), ``"bottom"``
-    (z = 0), ``"top"`` (z = H) or ``"end"`` (the end face x = x_min = x_max).
+    (z = 0), ``"top"`` (z = H), ``"end"`` (the end face x = x_min = x_max) or ``"section"``
+    (the cross-section x = x_min = x_max inside the beam, every node of it: a grip; the
+    mesh puts a node plane there).
     """
 
     kind: str
@@ -75,10 +77,14 @@ class Support:
     def __post_init__(self) -> None:
         if self.kind not in ("clamp", "lift", "symmetry"):
             raise InputError(f"support kind must be clamp, lift or symmetry, got {self.kind!r}")
-        if self.faces not in ("all", "bottom", "top", "end"):
-            raise InputError(f"support faces must be all, bottom, top or end, got {self.faces!r}")
+        if self.faces not in ("all", "bottom", "top", "end", "section"):
+            raise InputError(f"support faces must be all, bottom, top, end or section, got "
+                             f"{self.faces!r}")
         if self.x_max < self.x_min:
             raise InputError(f"support x range [{self.x_min}, {self.x_max}] mm is empty")
+        if self.faces in ("end", "section") and self.x_max - self.x_min > 1e-9:
+            raise InputError(f"a support on the {self.faces} face x = x_min = x_max needs "
+                             f"x_min == x_max, got [{self.x_min}, {self.x_max}] mm")
 
 
 @dataclass(frozen=True)
@@ -369,7 +375,7 @@ class ForwardModel:
             m &= np.abs(pts[:, 2]) < tol
         elif s.faces == "top":
             m &= np.abs(pts[:, 2] - p.thickness) < tol
-        elif s.faces == "end":
+        elif s.faces in ("end", "section"):
             m &= np.abs(pts[:, 0] - s.x_min) < tol
         idx = np.flatnonzero(m)
         if idx.size == 0:

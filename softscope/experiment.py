@@ -147,8 +147,10 @@ class Pins(_Strict):
 
 
 class Clamp(_Strict):
-    """A clamp over x in [x_min_mm, x_max_mm] (an end face when the interval is empty);
-    ``motion = "lift"``: the clamp rises by the load history (a lifted end)."""
+    """A clamp over x in [x_min_mm, x_max_mm] (jaws on the faces of that stretch); an empty
+    interval holds an end face and must then sit at x = 0 or x = the specimen's length (a
+    cross-section inside the specimen is a ``grip``); ``motion = "lift"``: the clamp rises
+    by the load history (a lifted end)."""
 
     type: Literal["clamp"]
     x_min_mm: NonNegFloat
@@ -173,7 +175,28 @@ class Pusher(_Strict):
     motion: Literal["lift"] = "lift"
 
 
-BoundaryCondition = Annotated[Clamp | Pusher, Field(discriminator="type")]
+class Grip(_Strict):
+    """An actuator (or fixture) gripping the specimen's cross-section at x = ``x_mm``:
+    every point of that section, through the width and the thickness, follows the load
+    history (``motion = "lift"``) or holds (``"fixed"``), its x and y held. ``length_mm``
+    > 0 grips a slab of that length centred at ``x_mm`` instead of a plane. The paper's
+    actuator clamped around the beam's centre is ``{ type = "grip", x_mm = 50 }``."""
+
+    type: Literal["grip"]
+    x_mm: NonNegFloat
+    length_mm: NonNegFloat = 0.0
+    motion: Literal["fixed", "lift"] = "lift"
+
+    @property
+    def x_min_mm(self) -> float:
+        return self.x_mm - self.length_mm / 2
+
+    @property
+    def x_max_mm(self) -> float:
+        return self.x_mm + self.length_mm / 2
+
+
+BoundaryCondition = Annotated[Clamp | Pusher | Grip, Field(discriminator="type")]
 
 
 class Load(_Strict):
@@ -189,6 +212,12 @@ class Load(_Strict):
     shape: str = ""
     times_s: Annotated[list[FiniteFloat], Field(min_length=2)]
     lift_mm: Annotated[list[FiniteFloat], Field(min_length=2)]
+    #: what the lift is measured from: ``"gripped_rest"``, the actuator's position where it
+    #: took hold of the specimen at rest (frame 0, after any sag: the lift has no rest
+    #: offset by construction, and the diagnosis does not offer one); ``"nominal"``, a
+    #: position set before the specimen was mounted (a rest offset is possible);
+    #: ``"unstated"`` (the default): not said, both are considered
+    lift_reference: Literal["gripped_rest", "nominal", "unstated"] = "unstated"
 
     @model_validator(mode="after")
     def _history(self) -> Load:
@@ -454,15 +483,29 @@ class Experiment(_Strict):
             raise ValueError(f"pins.material_mm[{i}] = {list(X[i])} lies outside the "
                              f"specimen box [0, {L}] x [0, {W}] x [0, {H}] mm")
         for i, bc in enumerate(self.boundary_conditions):
-            hi = bc.x_max_mm if isinstance(bc, Clamp) else bc.center_x_mm + bc.width_x_mm / 2
-            lo = bc.x_min_mm if isinstance(bc, Clamp) else bc.center_x_mm - bc.width_x_mm / 2
+            if isinstance(bc, Pusher):
+                lo, hi = bc.center_x_mm - bc.width_x_mm / 2, bc.center_x_mm + bc.width_x_mm / 2
+            else:
+                lo, hi = bc.x_min_mm, bc.x_max_mm
             if lo < -1e-9 or hi > L + 1e-9:
                 raise ValueError(f"boundary_conditions[{i}] spans x in [{lo}, {hi}] mm, "
                                  f"outside the specimen [0, {L}] mm")
-        if not any(isinstance(b, Pusher) or b.motion == "lift"
-                   for b in self.boundary_conditions):
-            raise ValueError("boundary_conditions: nothing lifts the specimen (no pusher and "
-                             "no clamp with motion = \"lift\")")
+            tol = 1e-9 * max(L, 1.0)
+            if isinstance(bc, Clamp) and hi - lo <= tol and min(lo, L - lo) > tol:
+                raise ValueError(
+                    f"boundary_conditions[{i}]: a clamp with an empty interval (x_min_mm = "
+                    f"x_max_mm = {lo:g}) holds an end face, so it must be at x = 0 or x = "
+                    f"{L:g}; to hold or lift the cross-section at x = {lo:g} mm write "
+                    f"{{ type = \"grip\", x_mm = {lo:g}, motion = \"{bc.motion}\" }}, or "
+                    "give the clamp's jaws their length (x_min_mm < x_max_mm)")
+        lifting = [b for b in self.boundary_conditions
+                   if isinstance(b, Pusher) or b.motion == "lift"]
+        if not lifting:
+            raise ValueError("boundary_conditions: nothing lifts the specimen (no pusher, "
+                             "and no clamp or grip with motion = \"lift\")")
+        if len(lifting) > 1:
+            raise ValueError(f"boundary_conditions: {len(lifting)} supports lift the specimen; "
+                             "the load history drives one (the actuator)")
         if self.membrane is not None and self.stiff_box is not None:
             raise ValueError("give either [membrane] or [stiff_box], not both")
         if self.membrane is not None and abs(self.membrane.width_mm - W) > 1e-9:
@@ -557,7 +600,15 @@ class Experiment(_Strict):
         L = self.specimen.length_mm
         sup, lifted = [], None
         for bc in self.boundary_conditions:
-            if isinstance(bc, Clamp):
+            if isinstance(bc, Grip):
+                plane = bc.length_mm <= 1e-9
+                x0, x1 = bc.x_min_mm, bc.x_max_mm
+                kind = "lift" if bc.motion == "lift" else "clamp"
+                if kind == "lift":
+                    lifted = len(sup)
+                sup.append(Support(kind, x0, x1, "section" if plane else "all",
+                                   hold_xy=True))
+            elif isinstance(bc, Clamp):
                 end = bc.x_max_mm - bc.x_min_mm <= 1e-9
                 x0 = (0.0 if bc.x_min_mm < L / 2 else L) if end else bc.x_min_mm
                 x1 = x0 if end else bc.x_max_mm
@@ -574,6 +625,30 @@ class Experiment(_Strict):
                                    bc.center_x_mm + bc.width_x_mm / 2, bc.face))
         assert lifted is not None  # the validator demands something that lifts
         return tuple(sup), lifted
+
+    @property
+    def actuator_x(self) -> float:
+        """x (mm) of the actuator: the pusher's centre, or the lifted clamp's or grip's."""
+        for bc in self.boundary_conditions:
+            if isinstance(bc, Pusher):
+                return float(bc.center_x_mm)
+        for bc in self.boundary_conditions:
+            if bc.motion == "lift":
+                return 0.5 * float(bc.x_min_mm + bc.x_max_mm)
+        raise AssertionError("the validator demands something that lifts")
+
+    @property
+    def fixed_supports_x(self) -> tuple[float, ...]:
+        """x (mm) of each fixed clamp's or grip's edge facing the actuator (the span's
+        end): what holds the specimen still, for the tracker's registration."""
+        centre = self.actuator_x
+        out = []
+        for bc in self.boundary_conditions:
+            if isinstance(bc, Pusher) or bc.motion != "fixed":
+                continue
+            lo, hi = float(bc.x_min_mm), float(bc.x_max_mm)
+            out.append(hi if hi <= centre else lo)
+        return tuple(out)
 
     def inclusion(self) -> tuple[str | None, dict[str, float], list[float]]:
         """Inclusion kind (``"membrane"``, ``"box"`` or None), its geometry parameters (mm)
@@ -687,7 +762,7 @@ def _loc(loc: tuple[Any, ...]) -> str:
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in ("clamp", "pusher") and out.endswith("]"):
+        elif part in ("clamp", "pusher", "grip") and out.endswith("]"):
             continue  # the discriminated union's tag: not a field of the file
         else:
             out += ("." if out else "") + str(part)

@@ -86,25 +86,8 @@ class ExperimentInfo:
         A fixed clamp over ``[x_min, x_max]`` holds the specimen up to the edge facing the
         span (the actuator's side); an end-face clamp (``x_min == x_max``) at its end.
         """
-        from softscope.experiment import Clamp, Pusher
-
-        L = exp.specimen.length_mm
-        pushers = [b for b in exp.boundary_conditions if isinstance(b, Pusher)]
-        lifted = [b for b in exp.boundary_conditions
-                  if isinstance(b, Clamp) and b.motion == "lift"]
-        if pushers:
-            act_x: float | None = float(pushers[0].center_x_mm)
-        elif lifted:
-            act_x = 0.5 * (lifted[0].x_min_mm + lifted[0].x_max_mm)
-        else:  # the schema demands something that lifts; keep the adapter total anyway
-            act_x = None
-        centre = act_x if act_x is not None else L / 2
-        clamp_x = []
-        for c in exp.boundary_conditions:
-            if not isinstance(c, Clamp) or c.motion != "fixed":
-                continue
-            lo, hi = float(c.x_min_mm), float(c.x_max_mm)
-            clamp_x.append(hi if hi <= centre else lo)
+        act_x: float | None = exp.actuator_x
+        clamp_x = list(exp.fixed_supports_x)
         fps = exp.video.fps
         if fps is None:
             t = exp.frame_times

@@ -50,7 +50,13 @@ radius_mm = 0.9
 height_mm = 0.0            # what the cameras track above the surface: a pin head's centre
 # names = ["p0", "p1", ...] # optional, one per pin
 
-# Boundary conditions: clamps ("fixed", or "lift" for a lifted end) and pushers.
+# Boundary conditions: clamps ("fixed", or "lift" for a lifted end), pushers, and grips
+# (an actuator or fixture holding a whole cross-section, e.g. clamped around the centre):
+#   [[boundary_conditions]]
+#   type = "grip"
+#   x_mm = 50.0            # the gripped cross-section (length_mm = 4.0: a slab instead)
+#   motion = "lift"        # or "fixed"
+# A clamp with x_min_mm = x_max_mm holds an end face (x = 0 or x = length_mm only).
 [[boundary_conditions]]
 type = "clamp"
 x_min_mm = 0.0
@@ -76,6 +82,10 @@ motion = "lift"
 times_s = [0.0, 0.5, 1.0, 1.5, 2.0]
 lift_mm = [0.0, 10.0, 20.0, 10.0, 0.0]
 # csv = "load.csv"
+# What the lift is measured from: "gripped_rest" (from where the actuator took hold of the
+# specimen at rest, after any sag: no rest offset possible), "nominal" (from a position set
+# before mounting: a rest offset is possible) or "unstated".
+lift_reference = "{lift_reference}"
 
 [video]                    # or pass --left/--right to softscope run
 fps = 30.0
@@ -141,27 +151,60 @@ exclude = []               # candidate effects to leave out, e.g. ["compressibil
 '''
 
 
+LIFT_REFERENCES = ("gripped_rest", "nominal", "unstated")
+QUESTION = ("Is the lift measured from where the actuator took hold of the specimen at rest "
+            "(after any sag)? [y = gripped_rest / n = nominal / ? = unstated]: ")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="experiment.toml", metavar="FILE",
                    help="where to write the template (default ./experiment.toml)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    p.add_argument("--lift-reference", choices=LIFT_REFERENCES, metavar="REF",
+                   help="what the lift is measured from: gripped_rest (where the actuator "
+                        "took hold of the specimen at rest), nominal (a position set before "
+                        "mounting) or unstated; asked when omitted on a terminal")
 
 
-def write_template(out: str | Path = "experiment.toml", force: bool = False) -> Path:
-    """Write :data:`TEMPLATE` to ``out`` (refuses to overwrite unless ``force``)."""
+def ask_lift_reference(read=input) -> str:
+    """The lift reference from a yes/no question (``read`` is :func:`input`)."""
+    for _ in range(3):
+        a = read(QUESTION).strip().lower()
+        if a in ("y", "yes", "gripped_rest"):
+            return "gripped_rest"
+        if a in ("n", "no", "nominal"):
+            return "nominal"
+        if a in ("?", "", "unstated"):
+            return "unstated"
+    return "unstated"
+
+
+def write_template(out: str | Path = "experiment.toml", force: bool = False,
+                   lift_reference: str = "unstated") -> Path:
+    """Write :data:`TEMPLATE` to ``out`` (refuses to overwrite unless ``force``) with the
+    load's ``lift_reference``."""
     out = Path(out)
+    if lift_reference not in LIFT_REFERENCES:
+        raise InputError(f"lift reference must be one of {', '.join(LIFT_REFERENCES)}, got "
+                         f"{lift_reference!r}")
     if out.exists() and not force:
         raise InputError(f"{out} exists: pass --force to overwrite it")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(TEMPLATE, encoding="utf-8")
+        out.write_text(TEMPLATE.replace("{lift_reference}", lift_reference),
+                       encoding="utf-8")
     except OSError as exc:
         raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
     return out
 
 
 def run(args: argparse.Namespace, ctx: Any) -> int:
-    out = write_template(args.out, args.force)
+    import sys
+
+    ref = args.lift_reference
+    if ref is None:
+        ref = ask_lift_reference() if sys.stdin.isatty() else "unstated"
+    out = write_template(args.out, args.force, ref)
     ctx.emit({"written": str(out)}, f"wrote {out}: fill it in, then "
              f"softscope run --experiment {out} --out RUN_DIR")
     return 0
