@@ -48,6 +48,9 @@ class EffectParameter:
     upper: float
     step: float
     unit: str = ""
+    #: a typical physical value, where the data alone cannot fix it (a density without a
+    #: force: only rho g / E_b is seen); None: none
+    nominal: float | None = None
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,11 @@ class Candidate:
     #: an input the candidate needs (e.g. ``"calibration"``); the caller drops the candidate
     #: with a note when it is absent
     requires: str | None = None
+    #: the effect sets an absolute scale for the moduli (gravity: rho g / E_b): on a base
+    #: model that is invariant to the moduli's common scale (no force observed) its refit
+    #: is a search along that flat direction, not a local step from wherever the base fit
+    #: sits on it
+    breaks_scale: bool = False
 
     @property
     def dim(self) -> int:
@@ -80,8 +88,10 @@ class Candidate:
 
 #: The library of named candidate effects (parameters of :class:`fem.forward.ForwardModel`).
 LIBRARY: tuple[Candidate, ...] = (
-    Candidate("gravity", (EffectParameter("density", 0.0, 0.0, 5000.0, 100.0, "kg/m^3"),),
-              "the specimen sags under its own weight before and during the test", True),
+    Candidate("gravity", (EffectParameter("density", 0.0, 0.0, 5000.0, 100.0, "kg/m^3",
+                                          nominal=1000.0),),
+              "the specimen sags under its own weight before and during the test", True,
+              breaks_scale=True),
     Candidate("clamp_slip", (EffectParameter("clamp_slip", 0.0, -3.0, 3.0, 0.05, "mm"),),
               "the clamped ends slide towards the centre as the specimen is pulled"),
     Candidate("viscoelastic", (EffectParameter("visco_g", 0.0, 0.0, 5.0, 0.05, ""),),
@@ -109,12 +119,27 @@ def _allowed(q: EffectParameter) -> float:
     return 1.0 if abs(q.upper - q.null) >= abs(q.lower - q.null) else -1.0
 
 
-def library(exclude: Sequence[str] = ()) -> tuple[Candidate, ...]:
+def library(exclude: Sequence[str] = (), hold: Sequence[str] = ()) -> tuple[Candidate, ...]:
+    """The library without the candidates ``exclude`` and with the parameters ``hold`` held
+    at their null values (what the set-up rules out: ``lift_offset`` for a lift measured
+    from the gripped rest state); a candidate left with no parameter is dropped."""
+    import dataclasses
+
     unknown = set(exclude) - {c.name for c in LIBRARY}
     if unknown:
         raise InputError(f"unknown candidate effect(s) {sorted(unknown)}; the library has "
                          f"{[c.name for c in LIBRARY]}")
-    return tuple(c for c in LIBRARY if c.name not in exclude)
+    params = {q.name for c in LIBRARY for q in c.parameters}
+    if set(hold) - params:
+        raise InputError(f"unknown candidate parameter(s) {sorted(set(hold) - params)}")
+    out = []
+    for c in LIBRARY:
+        if c.name in exclude:
+            continue
+        kept = tuple(q for q in c.parameters if q.name not in hold)
+        if kept:
+            out.append(c if len(kept) == c.dim else dataclasses.replace(c, parameters=kept))
+    return tuple(out)
 
 
 # ---------------------------------------------------------------------- evaluation
@@ -507,6 +532,164 @@ def _scan_refit(ev: _Evaluator, co: _Coords, c: Candidate, current: Mapping[str,
     return {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new, "scan": scan}
 
 
+def _valley_refit(ev: _Evaluator, space: Space, names: Sequence[str],
+                  cands: Sequence[Candidate], c: Candidate, current: Mapping[str, float],
+                  J: np.ndarray, scale: np.ndarray, max_iter: int, say,
+                  cheap: Sequence[str], group: Sequence[str],
+                  declared: Mapping[str, float], n_grid: int = 13):
+    """A scale-breaking candidate (gravity) on a base model invariant to the common scale
+    of the moduli ``group`` (no force observed): the base fit sits anywhere along that
+    flat direction, so a local step from it means nothing (a density of 27 times the
+    declared one, read at an E_b 80 times too stiff). The effect's parameter is set to its
+    declared value (``declared``, else its nominal one) and the moduli's common scale is
+    searched along the whole valley within their bounds (``n_grid`` points, refined twice
+    about the best; each point's chi2 after the best linear adjustment of the other base
+    parameters), then everything is refitted by Gauss-Newton from the best point: the base
+    parameters, and the effect's parameter too when it was not declared (it then shares a
+    flat direction with the scale: only rho g / E_b is seen). Returns None when the
+    candidate or the group does not allow it, else a dict (params, r, J, chi2, names: the
+    refit's coordinates, scan, declared: the value used or None)."""
+    q = c.parameters[0]
+    given = declared.get(q.name)
+    value = given if given is not None else q.nominal
+    if c.dim != 1 or value is None or not group or any(not space[n].log for n in group):
+        return None
+    z0 = np.array([space[n].to_search(current[n]) for n in group])
+    lo = max(space[n].bounds[0] - z for n, z in zip(group, z0))
+    hi = min(space[n].bounds[1] - z for n, z in zip(group, z0))
+    if not hi > lo:
+        return None
+
+    def point(shift: float) -> dict[str, float]:
+        return {**current, q.name: float(value),
+                **{n: float(space[n].from_search(z + shift)) for n, z in zip(group, z0)}}
+
+    Q, _ = np.linalg.qr(J)
+    tried: list[tuple[float, float, np.ndarray | None]] = []
+
+    def scan(shifts):
+        shifts = [float(np.clip(x, lo, hi)) for x in shifts]
+        for sh, rv in zip(shifts, ev.batch([point(x) for x in shifts])):
+            if rv is None:
+                tried.append((sh, np.inf, None))
+                continue
+            rs = rv * scale
+            e = rs - Q @ (Q.T @ rs)
+            tried.append((sh, float(e @ e), rs))
+
+    say(f"  {c.name}: {q.name} = {value:g} {q.unit} ({'declared' if given is not None else 'nominal'}"
+        f"); searching the moduli's common scale along the valley ({', '.join(group)})")
+    scan(np.linspace(lo, hi, n_grid))
+    d = (hi - lo) / max(n_grid - 1, 1)
+    for _ in range(2):
+        b = min(tried, key=lambda t: t[1])
+        if not np.isfinite(b[1]):
+            break
+        d *= 0.5
+        scan([b[0] - d, b[0] + d])
+    scan_doc = [{"scale_log10": sh, "chi2_adjusted": (c2 if np.isfinite(c2) else None)}
+                for sh, c2, _ in sorted(tried, key=lambda t: t[0])]
+    b = min(tried, key=lambda t: t[1])
+    if not np.isfinite(b[1]):
+        return {"params": None, "chi2": np.inf, "scan": scan_doc}
+    start = point(b[0])
+    rs = b[2]
+    ref_names = list(names) + ([q.name] if given is None else [])
+    co = _Coords(space, ref_names, cands)
+    Js = np.zeros((rs.size, len(ref_names)))
+    _fd_columns(ev, co, start, rs, Js, scale, list(range(len(ref_names))))
+    params, r_new, J_new, chi2_new, _ = _gauss_newton(ev, co, start, rs, Js, scale, max_iter,
+                                                      None, say, cheap)
+    return {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new, "names": ref_names,
+            "scan": scan_doc, "declared": given, "value": float(value),
+            "scale_log10": float(b[0])}
+
+
+def fit_statistics(J: np.ndarray, space: Space, names: Sequence[str],
+                   params: Mapping[str, float], cands: Sequence[Candidate] = (),
+                   dof: int | None = None, flat_fraction: float = 0.05) -> dict[str, Any]:
+    """Sigmas, statuses and measured combinations at a fit from its Jacobian ``J`` (the
+    weighted residuals' derivatives in the search coordinates of ``names``: log10 for the
+    space's log parameters).
+
+    A direction of the parameters is flat when its 1-sigma step exceeds ``flat_fraction``
+    of the search box along it (as :func:`inversion.identifiability.analyze` decides); a
+    parameter with a share in a flat direction is ``"not identifiable"`` with no sigma of
+    its own, and a flat direction through exactly two log parameters (the moduli's common
+    scale without a force) gives their ratio as the measured combination, with its sigma.
+    The covariance is scaled by the reduced chi2 when it exceeds 1 (``dof``: residuals
+    minus parameters; default from ``J``).
+
+    Returns {"sigma": {name: physical 1 sigma or None}, "status": {name: "identified" |
+    "not identifiable"}, "combinations": [{"label", "value", "sigma_rel", "names"}],
+    "flat_directions": [{name: coefficient}]}.
+    """
+    co = _Coords(space, names, cands)
+    p = len(names)
+    if p == 0:
+        return {"sigma": {}, "status": {}, "combinations": [], "flat_directions": []}
+    _, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    sv = np.concatenate([sv, np.zeros(p - len(sv))]) if len(sv) < p else sv
+    smax = float(sv.max()) if sv.max() > 0 else 1.0
+    flat, stiff = [], []
+    for k in range(p):
+        ext = 0.5 * float(np.abs(Vt[k]) @ (co.hi - co.lo))
+        (flat if sv[k] <= 1e-9 * smax or 1.0 / sv[k] > flat_fraction * ext
+         else stiff).append(k)
+    n = J.shape[0]
+    dof = max(n - p, 1) if dof is None else max(int(dof), 1)
+    Vs = Vt[stiff].T
+    cov = (Vs / sv[stiff] ** 2) @ Vs.T if stiff else np.zeros((p, p))
+    # the misfit's own size: a model that does not fit within sigma widens its intervals
+    # (the caller's chi2 is not known here; J alone cannot give it)
+    sigma, status = {}, {}
+    member = np.zeros(p, bool)
+    for k in flat:
+        member |= np.abs(Vt[k]) > 0.1
+    for i, nm in enumerate(names):
+        if member[i]:
+            sigma[nm], status[nm] = None, "not identifiable"
+            continue
+        sz = float(np.sqrt(max(cov[i, i], 0.0)))
+        if nm in space.names and space[nm].log:
+            sigma[nm] = float(params[nm]) * np.log(10.0) * sz
+        else:
+            sigma[nm] = sz
+        status[nm] = "identified"
+    combos, flats = [], []
+    for k in flat:
+        idx = [i for i in range(p) if abs(Vt[k, i]) > 0.1]
+        flats.append({names[i]: float(Vt[k, i]) for i in idx})
+        if len(idx) == 2 and all(names[i] in space.names and space[names[i]].log
+                                 for i in idx) and Vt[k, idx[0]] * Vt[k, idx[1]] > 0:
+            a, b = sorted(idx, key=lambda i: names[i] != "E_a")   # E_a/E_b, not E_b/E_a
+            cvec = np.zeros(p)
+            cvec[a], cvec[b] = 1.0, -1.0
+            sz = float(np.sqrt(max(cvec @ cov @ cvec, 0.0)))
+            combos.append({"label": f"{names[a]}/{names[b]}",
+                           "value": float(params[names[a]]) / float(params[names[b]]),
+                           "sigma_rel": float(np.log(10.0) * sz),
+                           "names": [names[a], names[b]]})
+    return {"sigma": sigma, "status": status, "combinations": combos, "flat_directions": flats}
+
+
+def scale_group_invariant(J: np.ndarray, space: Space, names: Sequence[str],
+                          group: Sequence[str], tol: float = 0.02) -> bool:
+    """True when the residuals do not change along the moduli's common log-scale: the sum
+    of ``group``'s columns of ``J`` (weighted residuals per decade) is below ``tol`` of the
+    largest of them, or moves the residuals by less than one sigma across the whole search
+    range. The claim that nothing in the data fixes an absolute modulus, checked on the
+    model itself."""
+    idx = [list(names).index(g) for g in group if g in names]
+    if len(idx) != len(group) or not idx or any(not space[g].log for g in group):
+        return False
+    cols = J[:, idx]
+    big = float(np.max(np.linalg.norm(cols, axis=0)))
+    along = float(np.linalg.norm(cols.sum(axis=1)))
+    span = min(space[g].bounds[1] - space[g].bounds[0] for g in group)
+    return along <= tol * big or along * span <= 1.0
+
+
 def _noise_scale(r0: np.ndarray, observations: Observations, pins_block: str,
                  model_sigma: np.ndarray | None, systematic: float = 0.0):
     """Per-axis noise check and the weights that put the residuals in units of the
@@ -553,6 +736,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
              polish_base: int = 0, model_sigma: np.ndarray | Callable | None = None,
              systematic: float = 0.0, cheap: Sequence[str] | None = None,
              refit_ratio: float = 0.25, refresh: Callable[[dict], bool] | None = None,
+             scale_group: Sequence[str] = (), declared: Mapping[str, float] | None = None,
+             distinct_bic: float = 6.0,
              progress: Callable[[str], None] | None = None) -> Diagnosis:
     """Diagnose the misfit of a base fit (see the module docstring).
 
@@ -583,6 +768,17 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
     refresh : called with the parameters after an effect is accepted; returns True when it
         has remade the model there (simulate then answers differently: a discretisation
         correction recomputed with the effect on), and the fit is polished again.
+    scale_group : the moduli (log parameters of ``space``) whose common scale nothing in
+        the data fixes (no force observed): checked on the base fit's Jacobian
+        (:func:`scale_group_invariant`); where it holds, the moduli are reported not
+        identifiable (their ratio measured), and a candidate that breaks the invariance
+        (gravity) is refitted by a search along the valley at its declared value
+        (:func:`_valley_refit`), whatever its local score.
+    declared : values the experiment declares for candidates' parameters (the material's
+        density): used where the data cannot fit them, reported beside the fitted value as
+        a check where they can.
+    distinct_bic : the BIC difference to the runner-up's full refit below which the two
+        explanations are reported as not told apart (6: "strong" evidence).
     progress : called with a status line now and then.
     """
     if not 0 < alpha < 0.5:
@@ -648,6 +844,16 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         return alarm, chi2, dof, {"p_chi2": p_chi2, "autocorrelation": rho,
                                   "p_structure": p_struct}
 
+    declared = dict(declared or {})
+    group = tuple(scale_group)
+    invariance = None
+    if group:
+        holds = scale_group_invariant(Js, space, names, group)
+        invariance = {"moduli": list(group), "holds": bool(holds)}
+        if not holds:
+            say(f"note: the model is not invariant to the common scale of {', '.join(group)}"
+                " (something else fixes it); the ordinary refits are used")
+            group = ()
     alarm, chi2_0, dof_0, tests0 = detect(r, len(names))
     R0 = split_pins(r)
     loc = locate(R0, lift) if R0 is not None else {}
@@ -662,6 +868,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                       f"p = {tests0['p_structure']:.2g}); nothing changed",
                       {"before": tests0, "noise": noise,
                        "failed_simulations": ev.failed, "last_failure": ev.last_error})
+        d.tests["scale_invariance"] = invariance
+        d.tests["statistics_after"] = fit_statistics(Js, space, names, base, cands, dof_0)
         d.arrays = {**arrays, "residual_after": r.copy()}
         return d
 
@@ -720,18 +928,44 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         # ---------------- refit the best few, accept by LR and BIC
         K = len(rows)
         best = None
+        refits: list[dict[str, Any]] = []
         excess = max(chi2_cur - dof_cur, 0.0)
-        for i_row, row in enumerate(rows[:refit_top]):
+
+        def valley(row) -> bool:
+            return bool(group) and row["_c"].breaks_scale and row["_c"].dim == 1
+
+        order = list(rows[:refit_top]) + [x for x in rows[refit_top:] if valley(x)]
+        for i_row, row in enumerate(order):
             c = row["_c"]
             rank_row = ranking[[x["effect"] for x in ranking].index(c.name)]
+            if valley(row):
+                # its local score was taken at an arbitrary point of the valley: refit it
+                # along the valley, whatever the score says
+                say(f"refitting with {c.name} along the moduli's flat direction")
+                v = _valley_refit(ev, space, current_names, cands, c, current, J_cur, scale,
+                                  max_iter, say, cheap, group, declared)
+                if v is not None:
+                    rank_row["valley_scan"] = v["scan"]
+                    if v["params"] is None:
+                        rank_row.update(refit_delta_chi2=None, refit_accepted=False)
+                        continue
+                    d_chi2 = chi2_cur - v["chi2"]
+                    crit = stats.chi2.ppf(1 - alpha / max(K, 1), c.dim)
+                    bic_gain = d_chi2 - c.dim * np.log(r_cur.size)
+                    row_ok = d_chi2 > crit and bic_gain > 0 and d_chi2 >= 0.5 * excess
+                    rank_row.update(refit_delta_chi2=float(d_chi2),
+                                    refit_accepted=bool(row_ok))
+                    refits.append({"effect": c.name, "chi2": float(v["chi2"]), "dim": c.dim,
+                                   "accepted": bool(row_ok)})
+                    if row_ok and (best is None or v["chi2"] < best[1]["chi2"]):
+                        best = (c, _refit_entry(c, v["params"], v["r"], v["J"], v["chi2"],
+                                                v["names"], space, cands, declared,
+                                                v["declared"]), d_chi2)
+                    continue
             if i_row and row["score"] < refit_ratio * rows[0]["score"]:
                 continue  # far behind the best: not worth a refit
             if row["unconfounded"] < 0.05 or row["score"] <= 0:
                 continue  # the base parameters can mimic it (or it is unphysical)
-            if best is not None and row["score"] < 0.5 * best[2]:
-                # its linearised drop is less than half of what the accepted one achieved
-                rank_row["refit_skipped"] = "its score is far below the drop already found"
-                continue
             if row["score"] < 0.05 * excess:
                 # acceptance needs half the excess, its linearised drop is a tenth of that
                 # (a response far from linear can realise a few times its score: the raised
@@ -766,26 +1000,26 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
             # that only nibbles at a residual it cannot shape is not the missing physics
             row_ok = d_chi2 > crit and bic_gain > 0 and d_chi2 >= 0.5 * excess
             rank_row.update(refit_delta_chi2=float(d_chi2), refit_accepted=bool(row_ok))
+            refits.append({"effect": c.name, "chi2": float(chi2_new), "dim": c.dim,
+                           "accepted": bool(row_ok)})
             if row_ok and (best is None or chi2_new < best[1]["chi2"]):
-                try:
-                    cov = np.linalg.pinv(J_new.T @ J_new)
-                    sg = np.sqrt(np.clip(np.diag(cov), 0, None))
-                except np.linalg.LinAlgError:
-                    sg = np.full(J_new.shape[1], np.nan)
-                k0 = len(current_names)
-                best = (c, {"chi2": chi2_new, "r": r_new, "J": J_new, "params": params,
-                            "effect_values": {q.name: params[q.name] for q in c.parameters},
-                            "sigma": {q.name: float(sg[k0 + i])
-                                      for i, q in enumerate(c.parameters)}}, d_chi2)
+                best = (c, _refit_entry(c, params, r_new, J_new, chi2_new, co.names, space,
+                                        cands, declared, None), d_chi2)
         if best is None:
             break
         c, res, d_chi2 = best
-        found.append({"effect": c.name, "values": res["effect_values"],
-                      "sigma": res["sigma"], "delta_chi2": float(d_chi2),
-                      "explanation": c.explanation,
-                      "base_moved": {n: (current[n], res["params"][n]) for n in current_names}})
+        entry = {"effect": c.name, "values": res["effect_values"],
+                 "sigma": res["sigma"], "delta_chi2": float(d_chi2),
+                 "explanation": c.explanation,
+                 "base_moved": {n: (current[n], res["params"][n]) for n in current_names}}
+        entry.update(res["extra"])
+        entry.update(_runner_up(c.name, res["chi2"], c.dim, refits, r_cur.size, distinct_bic,
+                                rows, chi2_cur))
+        found.append(entry)
         current = dict(res["params"])
-        current_names = current_names + [q.name for q in c.parameters]
+        current_names = list(res["names"])
+        if c.breaks_scale:
+            group = ()
         remaining = [x for x in remaining if x.name != c.name]
         r_cur, J_cur = res["r"], res["J"]
         stale_jacobian = False
@@ -843,7 +1077,10 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                     f"{', '.join(map(str, hot))} the base model fits with chi2/dof "
                     f"{c_w / dof_w:.3g}")
     else:
-        named = ", ".join(f["effect"] for f in found)
+        named = ", ".join(f["effect"] + (f" (or {f['runner_up']}: the data do not tell them "
+                                         f"apart, delta BIC {f['delta_bic']:.3g})"
+                                         if not f.get("distinct", True) else "")
+                          for f in found)
         msg = f"missing physics: {named} ({found[0]['explanation']}); chi2/dof " \
               f"{chi2_0 / dof_0:.3g} -> {chi2_cur / dof_cur:.3g}"
         verdict = "explained" if not alarm else "partly explained"
@@ -853,6 +1090,54 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                   ranking, found, base, current, ev.count, msg,
                   {"before": tests0, "after": tests_cur, "skipped": skipped, "noise": noise,
                    "without_pins": without, "failed_simulations": ev.failed,
-                   "last_failure": ev.last_error})
+                   "last_failure": ev.last_error, "scale_invariance": invariance,
+                   "statistics_after": fit_statistics(J_cur, space, current_names, current,
+                                                      cands, dof_cur)})
     d.arrays = {**arrays, "residual_after": r_cur.copy()}
     return d
+
+
+def _refit_entry(c: Candidate, params: Mapping[str, float], r: np.ndarray, J: np.ndarray,
+                 chi2: float, names: Sequence[str], space: Space, cands: Sequence[Candidate],
+                 declared: Mapping[str, float], used: float | None) -> dict[str, Any]:
+    """A refit's figures: the effect's values with their sigmas (from ``J`` in the refit's
+    coordinates ``names``), the declared value beside a fitted one as a check, or the
+    declared value used where the data could not fit it (``used``)."""
+    st = fit_statistics(J, space, names, params, cands)
+    values = {q.name: float(params[q.name]) for q in c.parameters}
+    sigma = {q.name: st["sigma"].get(q.name) for q in c.parameters}
+    extra: dict[str, Any] = {"units": {q.name: q.unit for q in c.parameters}}
+    if used is not None:
+        extra["declared_used"] = {q.name: float(used) for q in c.parameters}
+        extra["status"] = {q.name: "declared (used: the data fix only its ratio to the "
+                                   "moduli)" for q in c.parameters}
+    else:
+        chk = {q.name: float(declared[q.name]) for q in c.parameters if q.name in declared}
+        if chk:
+            extra["declared"] = chk
+        extra["status"] = {q.name: st["status"].get(q.name, "identified")
+                           for q in c.parameters}
+    return {"chi2": chi2, "r": r, "J": J, "params": dict(params), "names": list(names),
+            "effect_values": values, "sigma": sigma, "extra": extra}
+
+
+def _runner_up(name: str, chi2: float, dim: int, refits: Sequence[Mapping[str, Any]],
+               n: int, distinct_bic: float, rows: Sequence[Mapping[str, Any]] = (),
+               chi2_base: float = np.inf) -> dict[str, Any]:
+    """The best other explanation of the round and the BIC evidence between the two: from
+    its full refit, or, where no other candidate was worth a refit, from the best other
+    score (its linearised drop ``chi2_base - T``, an upper bound on what it can buy near
+    the null: ``basis = "score"``)."""
+    bic = chi2 + dim * np.log(n)
+    others = [dict(x, basis="refit") for x in refits
+              if x["effect"] != name and np.isfinite(x["chi2"])]
+    refitted = {x["effect"] for x in refits}
+    others += [{"effect": r["effect"], "chi2": chi2_base - float(r["score"]),
+                "dim": r["_c"].dim, "basis": "score"} for r in rows
+               if r["effect"] != name and r["effect"] not in refitted and r["score"] > 0]
+    if not others:
+        return {"runner_up": None, "delta_bic": None, "distinct": True, "runner_up_basis": None}
+    ru = min(others, key=lambda x: x["chi2"] + x["dim"] * np.log(n))
+    dbic = float(ru["chi2"] + ru["dim"] * np.log(n) - bic)
+    return {"runner_up": ru["effect"], "delta_bic": dbic, "distinct": dbic >= distinct_bic,
+            "runner_up_basis": ru["basis"]}
