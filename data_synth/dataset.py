@@ -235,6 +235,8 @@ def experiment_document(scene: Scene, files: dict[str, Any],
             "shape": scene.load.shape,
             "times_s": [float(t) for t in times],
             "lift_mm": [float(v) for v in scene.load.lift_mm(times)],
+            **({} if scene.lift_reference == "unstated"
+               else {"lift_reference": scene.lift_reference}),
         },
         "video": {"fps": scene.fps, "n_frames": len(times), **files["video"]},
         "calibration": {**files["calibration"],
@@ -360,7 +362,7 @@ def write_dataset(scene: Scene, out: str | Path, *, truth: Truth | None = None,
 
     files: dict[str, Any] = {"video": video, "calibration": calib_files}
     t3 = time.perf_counter()
-    force = truth_force(scene, truth)
+    force = truth_force(scene, truth) if scene.load_cell else None
     if force is not None:
         measured = load_cell_reading(force, seed)
         write_force_csv(out / FORCE_FILE, truth.times, measured, LOAD_CELL_SIGMA_N)

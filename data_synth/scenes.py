@@ -335,6 +335,13 @@ class Scene:
     unknowns: dict[str, tuple[float, float, str]] = field(default_factory=dict)
     #: which end faces/intervals the boundary conditions act on (for the experiment file)
     description: str = ""
+    #: a load cell under the actuator: its force CSV is written (False: the paper's own
+    #: set-up, video alone)
+    load_cell: bool = True
+    #: what the experiment file says the lift is measured from (``[load] lift_reference``):
+    #: the truth's actuator always takes hold of the specimen at rest, after any sag, so
+    #: "gripped_rest" is true of every recording; "unstated" (default) says nothing
+    lift_reference: str = "unstated"
 
     # ---------------------------------------------------------------- derived
     @property
@@ -370,6 +377,9 @@ class Scene:
                                  f"got {getattr(g, k)}")
         if not self.fps > 0:
             raise InputError(f"scene {self.name}: fps must be > 0, got {self.fps}")
+        if self.lift_reference not in ("gripped_rest", "nominal", "unstated"):
+            raise InputError(f"scene {self.name}: lift_reference must be gripped_rest, "
+                             f"nominal or unstated, got {self.lift_reference!r}")
         if self.n_frames < 1:
             raise InputError(f"scene {self.name}: the load history lasts {self.duration_s} s, "
                              f"less than one frame at {self.fps} fps")

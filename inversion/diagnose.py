@@ -137,8 +137,13 @@ def library(exclude: Sequence[str] = (), hold: Sequence[str] = ()) -> tuple[Cand
         if c.name in exclude:
             continue
         kept = tuple(q for q in c.parameters if q.name not in hold)
+        if kept and len(kept) < c.dim:
+            held = ", ".join(q.name for q in c.parameters if q.name in hold)
+            c = dataclasses.replace(c, parameters=kept,
+                                    explanation=f"{c.explanation}; {held} ruled out by the "
+                                                "set-up")
         if kept:
-            out.append(c if len(kept) == c.dim else dataclasses.replace(c, parameters=kept))
+            out.append(c)
     return tuple(out)
 
 
@@ -292,9 +297,28 @@ class Diagnosis:
                  f"({self.dof_before} dof), after {self.chi2_after / max(self.dof_after, 1):.3g}"
                  f" ({self.dof_after} dof); false-alarm rate {self.alpha:g}"]
         for f in self.found:
-            vals = ", ".join(f"{k} = {v:.4g} +- {f['sigma'].get(k, float('nan')):.2g}"
-                             for k, v in f["values"].items())
-            lines.append(f"found {f['effect']}: {vals} (delta chi2 {f['delta_chi2']:.4g})")
+            vals = []
+            for k, v in f["values"].items():
+                sg = f["sigma"].get(k)
+                if k in (f.get("declared_used") or {}):
+                    vals.append(f"{k} = {v:.4g} (declared, used: the data fix only its ratio "
+                                "to the moduli)")
+                else:
+                    vals.append(f"{k} = {v:.4g}" + (f" +- {sg:.2g}" if sg is not None else
+                                                    " (not identifiable)")
+                                + (f" (declared {f['declared'][k]:.4g})"
+                                   if k in (f.get("declared") or {}) else ""))
+            line = f"found {f['effect']}: {', '.join(vals)} (delta chi2 {f['delta_chi2']:.4g})"
+            if f.get("runner_up"):
+                line += (f"; runner-up {f['runner_up']} ({f.get('runner_up_basis')}), delta "
+                         f"BIC {f['delta_bic']:.3g}"
+                         + ("" if f.get("distinct", True) else ": not told apart"))
+            lines.append(line)
+        st = self.tests.get("statistics_after") or {}
+        for c in st.get("combinations") or []:
+            lines.append(f"measured: {c['label']} = {c['value']:.5g} +- "
+                         f"{100 * c['sigma_rel']:.2g} % (the moduli one by one are not "
+                         "identifiable: nothing fixes their scale)")
         if self.ranking:
             lines.append("candidates (score test): " + "; ".join(
                 f"{r['effect']} T={r['score']:.3g} p={r['p_value']:.2g} "
@@ -607,7 +631,8 @@ def _valley_refit(ev: _Evaluator, space: Space, names: Sequence[str],
 
 def fit_statistics(J: np.ndarray, space: Space, names: Sequence[str],
                    params: Mapping[str, float], cands: Sequence[Candidate] = (),
-                   dof: int | None = None, flat_fraction: float = 0.05) -> dict[str, Any]:
+                   dof: int | None = None, chi2: float | None = None,
+                   flat_fraction: float = 0.05) -> dict[str, Any]:
     """Sigmas, statuses and measured combinations at a fit from its Jacobian ``J`` (the
     weighted residuals' derivatives in the search coordinates of ``names``: log10 for the
     space's log parameters).
@@ -617,8 +642,8 @@ def fit_statistics(J: np.ndarray, space: Space, names: Sequence[str],
     parameter with a share in a flat direction is ``"not identifiable"`` with no sigma of
     its own, and a flat direction through exactly two log parameters (the moduli's common
     scale without a force) gives their ratio as the measured combination, with its sigma.
-    The covariance is scaled by the reduced chi2 when it exceeds 1 (``dof``: residuals
-    minus parameters; default from ``J``).
+    The covariance is scaled by the reduced chi2 ``chi2 / dof`` when it exceeds 1 (``dof``:
+    residuals minus parameters, default from ``J``; ``chi2`` None: not scaled).
 
     Returns {"sigma": {name: physical 1 sigma or None}, "status": {name: "identified" |
     "not identifiable"}, "combinations": [{"label", "value", "sigma_rel", "names"}],
@@ -640,8 +665,9 @@ def fit_statistics(J: np.ndarray, space: Space, names: Sequence[str],
     dof = max(n - p, 1) if dof is None else max(int(dof), 1)
     Vs = Vt[stiff].T
     cov = (Vs / sv[stiff] ** 2) @ Vs.T if stiff else np.zeros((p, p))
-    # the misfit's own size: a model that does not fit within sigma widens its intervals
-    # (the caller's chi2 is not known here; J alone cannot give it)
+    if chi2 is not None:
+        # a model that does not fit within sigma widens its intervals
+        cov = cov * max(1.0, float(chi2) / dof)
     sigma, status = {}, {}
     member = np.zeros(p, bool)
     for k in flat:
@@ -869,7 +895,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                       {"before": tests0, "noise": noise,
                        "failed_simulations": ev.failed, "last_failure": ev.last_error})
         d.tests["scale_invariance"] = invariance
-        d.tests["statistics_after"] = fit_statistics(Js, space, names, base, cands, dof_0)
+        d.tests["statistics_after"] = fit_statistics(Js, space, names, base, cands, dof_0,
+                                                     chi2_0)
         d.arrays = {**arrays, "residual_after": r.copy()}
         return d
 
@@ -1092,7 +1119,7 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                    "without_pins": without, "failed_simulations": ev.failed,
                    "last_failure": ev.last_error, "scale_invariance": invariance,
                    "statistics_after": fit_statistics(J_cur, space, current_names, current,
-                                                      cands, dof_cur)})
+                                                      cands, dof_cur, chi2_cur)})
     d.arrays = {**arrays, "residual_after": r_cur.copy()}
     return d
 

@@ -640,20 +640,46 @@ def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
         # effects' own parameters (not the diagnosis's nuisance parameters: registration,
         # model-error scale, which stay in diagnosis.params_after)
         after = dia.get("params_after") or {}
+        stats_after = (dia.get("tests") or {}).get("statistics_after") or {}
+        sig_after = stats_after.get("sigma") or {}
+        st_after = stats_after.get("status") or {}
         sig: dict[str, Any] = {}
         for f in dia.get("found") or []:
             for k, v in (f.get("values") or {}).items():
                 sig[k] = (f.get("sigma") or {}).get(k)
+                st = (f.get("status") or {}).get(k)
                 params[k] = {"value": v, "unit": f.get("units", {}).get(k, ""),
-                             "status": f"found: {f.get('effect')}", "sigma": sig[k]}
+                             "status": f"found: {f.get('effect')}"
+                             + (f"; {st}" if st and st != "identified" else ""),
+                             "sigma": sig[k]}
+                if k in (f.get("declared") or {}):
+                    params[k]["declared"] = f["declared"][k]
+        combos = {n: c for c in stats_after.get("combinations") or [] for n in c["names"]}
+        found = bool(dia.get("found"))
         for k in list(params):
-            if k in after and k not in sig:
-                params[k] = {**params[k], "value": after[k],
-                             "base_value": params[k].get("value"),
-                             "status": "refitted"
-                             if dia.get("found") else params[k].get("status"),
-                             "sigma": (dia.get("sigma_after") or {}).get(k,
-                                                                       params[k].get("sigma"))}
+            if k in after and k not in sig and k in st_after and (
+                    found or after[k] != params[k].get("value")):
+                # refitted with the effects found (or the base fit polished by the
+                # diagnosis): the sigma and the status are that model's, at that point
+                # (not the base fit's interval or factor)
+                ident = st_after.get(k, "identified")
+                entry = {kk: vv for kk, vv in params[k].items()
+                         if kk not in ("factor", "interval", "sigma", "note")}
+                entry.update(value=after[k], base_value=params[k].get("value"),
+                             sigma=sig_after.get(k),
+                             status="refitted" if found else "polished")
+                if ident == "not identifiable":
+                    c = combos.get(k)
+                    entry["status"] = "not identifiable" + (
+                        f"; {c['label']} measured" if c else "")
+                    entry["sigma"] = None
+                params[k] = entry
+        if any(isinstance(v, dict) and v.get("base_value") is not None
+               for v in params.values()) and stats_after.get("combinations"):
+            doc["combinations_after"] = [
+                {**c, "text": f"{c['label']} = {c['value']:.6g} +- "
+                              f"{100 * c['sigma_rel']:.3g} % (1 sigma, after the diagnosis)"}
+                for c in stats_after["combinations"]]
     doc["parameters"] = params
     reg = read(out / "fit" / "registration_refined.json")
     if reg:
@@ -798,6 +824,8 @@ def _summary(doc: Mapping[str, Any]) -> str:
         for c in base.get("combinations") or []:
             if isinstance(c, dict) and c.get("text"):
                 lines.append(f"  measured: {c['text']}")
+        for c in doc.get("combinations_after") or []:
+            lines.append(f"  measured: {c['text']}")
     tr = doc.get("truth")
     if tr:
         eff = tr.get("effects") or {}

@@ -80,6 +80,7 @@ def test_gravity_at_the_declared_density_is_found_along_the_valley(names, E_b_at
     d = run(truth, names, E_b_at)
     assert d.tests["scale_invariance"] == {"moduli": list(names), "holds": True}
     assert d.verdict == "explained", d.summary()
+    assert "density = 1030 (declared, used" in d.summary()
     f = d.found[0]
     assert f["effect"] == "gravity"
     assert f["declared_used"] == {"density": 1030.0} and f["values"]["density"] == 1030.0
@@ -100,6 +101,7 @@ def test_without_a_force_or_weight_the_moduli_are_not_identifiable_only_their_ra
     assert st["status"]["E_b"] == st["status"]["E_a"] == "not identifiable"
     assert st["sigma"]["E_b"] is None
     (combo,) = st["combinations"]
+    assert "measured: E_a/E_b" in d.summary()
     assert combo["label"] == "E_a/E_b"
     assert abs(combo["value"] / 300.0 - 1) < 0.02 and 0 < combo["sigma_rel"] < 0.02
     assert d.found[0]["runner_up"] is not None and d.found[0]["delta_bic"] > 0

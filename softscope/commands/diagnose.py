@@ -429,8 +429,16 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     obs = Observations(blocks)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a directory")
-    cands = list(library(exclude))
     notes: list[str] = []
+    hold: tuple[str, ...] = ()
+    if exp.load.lift_reference == "gripped_rest":
+        # the lift counts from where the actuator took hold of the specimen at rest: no
+        # rest offset is possible (an offset would only mimic the sag at the centre)
+        hold = ("lift_offset",)
+        notes.append("actuator_error: lift_offset ruled out (load.lift_reference = "
+                     "\"gripped_rest\": the lift is measured from the gripped rest state); "
+                     "only its scale is a candidate")
+    cands = list(library(exclude, hold=hold))
     cameras = None
     if calib is not None:
         cameras = _cameras_in_specimen_frame(Path(calib), obs_path)
@@ -529,7 +537,11 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
             t1 = time.perf_counter()
             correction, err = corrections_at(base_fit)
             if correction is None:
-                raise ComputationError(f"the discretisation check failed: {err}")
+                # a check, not the diagnosis: go on without the correction, and say so
+                notes.append(f"the discretisation check failed ({err}): the diagnosis ran "
+                             "without the discretisation correction, so a mesh error of the "
+                             "inversion's model can read as a misfit")
+                say(f"note: {notes[-1]}")
             timing["refined_mesh"] = time.perf_counter() - t1
         model.corrections = dict(correction or {})
         extra = [Real(n, -0.01, 0.01, unit="rad") for n in REGISTRATION[:3]] + \
@@ -571,11 +583,18 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
 
         refreshed: list[float] = []
         t2 = time.perf_counter()
+        # no force observed: nothing but a scale-breaking effect fixes the moduli's common
+        # scale (the diagnosis checks the claim on the model's own Jacobian)
+        moduli = tuple(n for n in space.names if n in ("E_b", "E_a") and space[n].log)
+        scale_group = moduli if "force" not in obs.names else ()
+        declared = {}
+        if exp.material.density_kg_m3 is not None:
+            declared["density"] = float(exp.material.density_kg_m3)
         d = diagnose(model, obs, fit_space, fit0, candidates=cands, alpha=alpha,
                      lift=np.asarray(exp.load.lift_mm, float), executor=rex,
                      polish_base=4, max_iter=8, progress=say, model_sigma=model_sigma,
                      systematic=systematic, cheap=obs_params,
-                     refresh=refresh)
+                     refresh=refresh, scale_group=scale_group, declared=declared)
         timing["diagnosis"] = time.perf_counter() - t2
         final_correction = model.corrections
         model.corrections = dict(correction or {})  # the base fit as the diagnosis saw it
