@@ -21,6 +21,21 @@ chi2/dof before and after, and the error of E_a/E_b (and E_b) before and after.
 
 The last line: ``diagnosis: named_first=<k>/<n> false_alarms=<k>/<m>
 chi2_after_median=<x>``.
+
+``--variants``: the same questions on recordings unlike data_synth's defaults, of the paper's
+own set-up (:func:`variant_scene`): no load cell (video alone), the actuator gripping the
+centre section (a 2 mm slab) with the lift measured from the gripped rest state, 19 pins at
+mid-thickness on the front face, painted dots under another light and a slight defocus,
+60 frames at 30 fps, 1280 x 800, and a truth on another element (hex8i) and mesh
+(240 x 10 x 5) than any inversion mesh; on the membrane beam (a 0.5 mm layer meshed as
+cells in the truth: the paper's "equivalent layer", E_b, E_a and the half-length W_x
+unknown) and on the homogeneous beam (E_b alone). Cases: each effect the set-up allows,
+gravity with a real actuator offset (that file then says the lift is referenced to a
+nominal zero), and three controls. Last line: ``diagnosis_variants: named_first=<k>/<n>
+false_alarms=<k>/<m> ratio_err_max_pct=<x> edge_err_max_mm=<y> frame_err_max_mm=<z>
+truth_in_2sigma=<k>/<n>``.
+
+    python3 benchmarks/diagnosis.py --variants --keep /tmp/diag-variants --json v.json
 """
 
 from __future__ import annotations
@@ -165,6 +180,194 @@ def row_of(name: str, effects: dict[str, float], diag: dict[str, Any], tp: dict[
     return row
 
 
+#: the variants' recording: the paper's own set-up (see the module docstring)
+VARIANT_TRUTH_MESH = (240, 10, 5)
+VARIANT_LAYER_MM = 0.5
+
+
+def variant_scene(beam: str, effects: dict[str, float], lift_reference: str = "gripped_rest"):
+    """The experiment beam as another lab would record it (see the module docstring);
+    ``beam``: "membrane" or "homogeneous"."""
+    import dataclasses
+
+    from data_synth.scenes import (Clamp, LoadHistory, Membrane, Pins, Rig, StereoRig,
+                                   experiment_beam)
+
+    sc = experiment_beam(membrane=beam == "membrane")
+    L = sc.geometry.length_mm
+    pins = tuple((float(x), 0.0, sc.geometry.thickness_mm / 2)
+                 for x in np.linspace(10.0, L - 10.0, 19))
+    rig = dataclasses.replace(sc.rig, clamps=(Clamp(0.0, 10.0), Clamp(L - 10.0, L),
+                                              Clamp(49.0, 51.0, "lift")), pusher=None)
+    sc = dataclasses.replace(
+        sc, rig=rig, pins=Pins(material_mm=pins, radius_mm=0.8, albedo=0.12,
+                               style="painted"),
+        cameras=dataclasses.replace(StereoRig(), width_px=1280, height_px=800),
+        load=dataclasses.replace(LoadHistory(), rest_before_s=0.2, ramp_up_s=0.6,
+                                 hold_s=0.4, ramp_down_s=0.6, rest_after_s=0.2),
+        fps=30.0, truth_mesh=VARIANT_TRUTH_MESH, truth_element="hex8i", load_cell=False,
+        lift_reference=lift_reference, effects=dict(effects),
+        membrane=None if beam != "membrane" else Membrane(
+            thickness_mm=VARIANT_LAYER_MM, truth_model="layer", truth_layer_cells=4),
+        unknowns={"E_b": (1.0e5, 1.0e6, "log")} | (
+            {"E_a": (1.0e7, 1.0e9, "log"), "W_x": (15.0, 25.0, "linear")}
+            if beam == "membrane" else {}),
+        description="both ends clamped over 10 mm; an actuator grips the centre (x in "
+                    "[49, 51] mm) and lifts it; no load cell")
+    return sc.validate()
+
+
+VARIANT_RENDER = {"supersample": 2, "read_noise_dn": 1.2, "light_dir": (0.4, -0.5, 1.0),
+                  "ambient": 0.25, "diffuse": 0.9, "blur_sigma_px": 0.6}
+
+
+def variant_matrix() -> list[tuple[str, str, dict[str, float], int, str]]:
+    """(name, beam, effects, seed, lift reference) of the variants."""
+    from data_synth.scenes import EFFECTS
+
+    d = {e: EFFECTS[e].default for e in EFFECTS}
+    cases = []
+    for beam, effs in (("membrane", ("gravity", "clamp_slip", "actuator_error",
+                                     "membrane_offset")),
+                       ("homogeneous", ("gravity", "clamp_slip", "actuator_error"))):
+        b = beam[:4]
+        for e in effs:
+            # the membrane raised to mid-height (the file says it is at the bottom)
+            m = 1.25 if e == "membrane_offset" else d[e]
+            cases.append((f"v-{b}-{e}", beam, {e: m}, 0, "gripped_rest"))
+        cases.append((f"v-{b}-control-s0", beam, {}, 0, "gripped_rest"))
+    cases.append(("v-memb-control-s1", "membrane", {}, 1, "gripped_rest"))
+    cases.append(("v-memb-gravity+actuator_offset", "membrane",
+                  {"gravity": 1.0, "actuator_offset": -1.0}, 0, "nominal"))
+    return cases
+
+
+def run_variant(work: Path, name: str, beam: str, effects: dict[str, float], seed: int,
+                lift_reference: str, *, budget: int, workers: int, levels: int,
+                rediagnose: bool = False, say=print) -> dict[str, Any]:
+    """Render (cached) and run one variant; its row (as :func:`row_of`, plus the frame's
+    and the membrane's errors and the truth-in-2-sigma counts)."""
+    from data_synth.dataset import write_dataset
+    from data_synth.render import RenderSettings
+    from softscope.pipeline import run
+
+    data = work / name / "data"
+    settings = {"beam": beam, "effects": effects, "seed": seed, "ref": lift_reference,
+                "render": {k: list(v) if isinstance(v, tuple) else v
+                           for k, v in VARIANT_RENDER.items()},
+                "truth_mesh": list(VARIANT_TRUTH_MESH), "format": 1}
+    stamp = data / "bench_settings.json"
+    t0 = time.time()
+    if not (stamp.exists() and (data / "truth.json").exists()
+            and json.loads(stamp.read_text()) == settings):
+        scene = variant_scene(beam, effects, lift_reference)
+        write_dataset(scene, data, truth_model="fem", seed=seed, calibration=True,
+                      settings=RenderSettings(**VARIANT_RENDER),
+                      calib_options={"supersample": 2})
+        stamp.write_text(json.dumps(settings))
+    t_synth = time.time() - t0
+    t1 = time.time()
+    rd = work / name / "run"
+    if not (rediagnose and (rd / "invert" / "result.json").exists()):
+        shutil.rmtree(rd, ignore_errors=True)
+    res = run(data / "experiment.toml", out=rd, workers=workers, budget=budget, seed=0,
+              mesh=INV_MESH, levels=levels, diagnose=True, report=False, rerun=False,
+              truth=data / "truth.json", calib_left=data / "calib" / "left",
+              calib_right=data / "calib" / "right", board=data / "calib" / "board.json",
+              redo=("diagnose",) if rediagnose else ())
+    diag = json.loads((rd / "diagnose" / "diagnosis.json").read_text())
+    result = json.loads((rd / "result.json").read_text())
+    tp = json.loads((data / "truth.json").read_text())["params"]
+    row = variant_row(name, beam, effects, diag, result, tp)
+    row.update(synth_s=t_synth, run_s=time.time() - t1)
+    return row
+
+
+def variant_row(name: str, beam: str, effects: dict[str, float], diag: dict[str, Any],
+                result: dict[str, Any], tp: dict[str, Any]) -> dict[str, Any]:
+    """A variant's row: what was named, the moduli (the ratio on the membrane beam, E_b
+    where gravity fixes the scale), the membrane's ends, the frame, and for every reported
+    value with a sigma whether the truth lies within 2 sigma."""
+    found = [f["effect"] for f in diag["found"]]
+    lib = {"actuator_offset": "actuator_error"}
+    want = [lib.get(e, e) for e in effects]
+    params = result.get("parameters", {})
+    truth = (result.get("truth") or {}).get("parameters", {})
+    row: dict[str, Any] = {
+        "case": name, "beam": beam, "effect": "+".join(effects) or None,
+        "verdict": diag["verdict"], "found": found,
+        "chi2_before": diag["chi2_before"] / max(diag["dof_before"], 1),
+        "chi2_after": diag["chi2_after"] / max(diag["dof_after"], 1),
+        "diag_s": diag.get("timing_s", {}).get("total"), "message": diag["message"],
+        "runner_up": [f.get("runner_up") for f in diag["found"]],
+        "delta_bic": [f.get("delta_bic") for f in diag["found"]]}
+    row["named_first"] = bool(want) and bool(found) and found[0] in want and         set(want) <= set(found)
+    after = diag.get("params_after") or {}
+    if beam == "membrane":
+        ratio_t = tp["E_a"] / tp["E_b"]
+        row["ratio_err_before"] = (diag["params_before"]["E_a"] / diag["params_before"]["E_b"]
+                                   / ratio_t - 1)
+        row["ratio_err_after"] = after["E_a"] / after["E_b"] / ratio_t - 1
+        w = after.get("W_x", diag["params_before"].get("W_x"))
+        if w is not None:
+            c = 50.0
+            row["edge_err_mm"] = max(abs((c - w) - (tp["C_x"] - tp["W_x"])),
+                                     abs((c + w) - (tp["C_x"] + tp["W_x"])))
+    else:
+        row["ratio_err_before"] = row["ratio_err_after"] = None
+    scale_fixed = "density" in after or any(f.get("effect") == "gravity"
+                                            for f in diag["found"])
+    row["E_b_err_after"] = after["E_b"] / tp["E_b"] - 1 if scale_fixed else None
+    te = (result.get("truth") or {}).get("trajectories_rms_mm") or {}
+    row["frame_err_tracked_mm"] = te.get("tracked")
+    row["frame_err_mm"] = te.get("refined", te.get("tracked"))
+    inside, total = 0, 0
+    for k, v in params.items():
+        t = truth.get(k)
+        sg = v.get("sigma") if isinstance(v, dict) else None
+        if t is None or sg is None or not isinstance(v.get("value"), (int, float)):
+            continue
+        total += 1
+        inside += abs(v["value"] - t["truth"]) <= 2 * sg
+    row["in_2sigma"], row["n_sigma"] = inside, total
+    return row
+
+
+def variants_line(rows: list[dict[str, Any]]) -> str:
+    eff = [r for r in rows if r["effect"]]
+    ctl = [r for r in rows if not r["effect"]]
+    errs = [abs(r["ratio_err_after"]) for r in rows if r.get("ratio_err_after") is not None]
+    errs += [abs(r["E_b_err_after"]) for r in rows if r.get("E_b_err_after") is not None]
+    edges = [r["edge_err_mm"] for r in rows if r.get("edge_err_mm") is not None]
+    frames = [r["frame_err_mm"] for r in rows if r.get("frame_err_mm") is not None]
+    fmt = lambda v, k=1.0: f"{k * max(v):.3g}" if v else "nan"  # noqa: E731
+    return (f"diagnosis_variants: named_first={sum(r['named_first'] for r in eff)}/{len(eff)} "
+            f"false_alarms={sum(r['verdict'] != 'adequate' for r in ctl)}/{len(ctl)} "
+            f"ratio_err_max_pct={fmt(errs, 100.0)} edge_err_max_mm={fmt(edges)} "
+            f"frame_err_max_mm={fmt(frames)} "
+            f"truth_in_2sigma={sum(r['in_2sigma'] for r in rows)}/"
+            f"{sum(r['n_sigma'] for r in rows)}")
+
+
+def variants_table(rows: list[dict[str, Any]]) -> str:
+    head = (f"{'case':32s} {'verdict':17s} {'named':28s} {'chi2/dof':17s} "
+            f"{'ratio err':9s} {'E_b err':8s} {'edge mm':7s} {'frame mm':13s} {'2sig':5s}")
+    lines = [head, "-" * len(head)]
+    pc = lambda v: "-" if v is None else f"{100 * v:+.1f}%"  # noqa: E731
+    for r in rows:
+        named = ",".join(r["found"]) or "-"
+        if r["found"] and r["runner_up"][0]:
+            named += f" (vs {r['runner_up'][0]} {r['delta_bic'][0]:.0f})"
+        fr = ("-" if r.get("frame_err_mm") is None else
+              f"{r['frame_err_tracked_mm']:.3f}->{r['frame_err_mm']:.3f}")
+        lines.append(f"{r['case']:32s} {r['verdict']:17s} {named[:28]:28s} "
+                     f"{r['chi2_before']:7.3g}->{r['chi2_after']:<7.3g} "
+                     f"{pc(r.get('ratio_err_after')):9s} {pc(r.get('E_b_err_after')):8s} "
+                     f"{'-' if r.get('edge_err_mm') is None else format(r['edge_err_mm'], '.3f'):7s} "
+                     f"{fr:13s} {r['in_2sigma']}/{r['n_sigma']}")
+    return "\n".join(lines)
+
+
 def matrix(seeds: list[int], quick: bool) -> list[tuple[str, dict[str, float], int, dict]]:
     from data_synth.scenes import EFFECTS
 
@@ -235,7 +438,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
                     help="print the table and last line of rows written by --json (several "
                          "files: their rows in order, a later row replacing an earlier one "
                          "of the same case), run nothing")
+    ap.add_argument("--variants", action="store_true",
+                    help="the variants unlike data_synth's defaults (module docstring)")
     args = ap.parse_args(argv)
+    if args.variants:
+        return main_variants(args)
     if args.report:
         by_case: dict[str, dict[str, Any]] = {}
         for f in args.report:
@@ -278,6 +485,43 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
     print(summary_line(rows))
+    return rows
+
+
+def main_variants(args) -> list[dict[str, Any]]:
+    if args.report:
+        rows = [r for f in args.report for r in json.loads(Path(f).read_text())]
+        print(variants_table(rows))
+        print(variants_line(rows))
+        return rows
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="diag-var-"))
+    work.mkdir(parents=True, exist_ok=True)
+    cases = variant_matrix()
+    if args.only:
+        cases = [c for c in cases if any(c[0].startswith(o) for o in args.only)]
+    rows = []
+    try:
+        for name, beam, effects, seed, ref in cases:
+            t0 = time.time()
+            try:
+                row = run_variant(work, name, beam, effects, seed, ref, budget=args.budget,
+                                  workers=args.workers, levels=args.levels,
+                                  rediagnose=args.rediagnose)
+            except Exception as exc:  # noqa: BLE001 - a failed case is a row, not the end
+                print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
+                continue
+            rows.append(row)
+            if args.json:
+                Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
+            print(f"{name}: {row['verdict']}, found {row['found']}, chi2/dof "
+                  f"{row['chi2_before']:.3g} -> {row['chi2_after']:.3g} "
+                  f"({time.time() - t0:.0f} s)", flush=True)
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    print()
+    print(variants_table(rows))
+    print(variants_line(rows))
     return rows
 
 

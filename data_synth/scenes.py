@@ -56,6 +56,10 @@ EFFECTS: dict[str, EffectSpec] = {e.name: e for e in [
                "incompressible"),
     EffectSpec("actuator_error", 0.05, "fraction",
                "the real lift is (1 + magnitude) times the reported load history"),
+    EffectSpec("actuator_offset", -1.0, "mm",
+               "the real lift is the reported one plus this offset at every frame (the "
+               "actuator's zero set before the specimen was mounted: at rest it already "
+               "pushes or pulls)"),
     EffectSpec("membrane_offset", 0.5, "mm",
                "the membrane sits this far above the bottom face instead of on it"),
     EffectSpec("camera_time_offset", 0.01, "s",
@@ -173,6 +177,10 @@ class Membrane:
     width_mm: float = 25.0
     thickness_mm: float = 0.1
     center_x_mm: float = 50.0
+    #: how the FE truth meshes it: "membrane" (embedded film, no bending of its own) or
+    #: "layer" (cells of its own through its thickness, ``truth_layer_cells`` of them)
+    truth_model: str = "membrane"
+    truth_layer_cells: int = 4
 
 
 @dataclass(frozen=True)

@@ -75,7 +75,10 @@ def inclusion_from_scene(scene: Scene) -> tuple[str | None, dict[str, float], li
         t = m.thickness_mm
         params = {"C_x": m.center_x_mm, "W_x": m.length_mm / 2, "C_z": t / 2, "W_z": t / 2,
                   "E_a": scene.materials.E_a_pa}
-        return "membrane", params, []
+        if m.truth_model not in ("membrane", "layer"):
+            raise InputError(f"membrane.truth_model must be membrane or layer, got "
+                             f"{m.truth_model!r}")
+        return m.truth_model, params, []
     if scene.stiff_box is not None:
         b = scene.stiff_box
         return "box", {"C_x": 0.5 * (b.x_min_mm + b.x_max_mm),
@@ -106,7 +109,8 @@ def problem_from_scene(scene: Scene, mesh: tuple[int, int, int] | None = None,
         lift_times=tuple(t_hist), lift_mm=tuple(lift), frame_times=tuple(times),
         pins=tuple(map(tuple, true_pin_material(scene))), material=model, inclusion=kind,
         force_from=lifted, defaults=defaults, z_breaks=tuple(zb), levels=levels,
-        element=scene.truth_element)
+        element=scene.truth_element,
+        layer_cells=scene.membrane.truth_layer_cells if kind == "layer" else 2)
 
 
 def effect_parameters(scene: Scene) -> dict[str, float]:
@@ -127,6 +131,8 @@ def effect_parameters(scene: Scene) -> dict[str, float]:
         out["nu"] = eff["compressibility"]
     if "actuator_error" in eff:
         out["lift_scale"] = 1.0 + eff["actuator_error"]
+    if "actuator_offset" in eff:
+        out["lift_offset"] = eff["actuator_offset"]
     if "membrane_offset" in eff:
         if scene.membrane is None:
             raise InputError("membrane_offset needs a membrane in the scene")

@@ -117,6 +117,13 @@ class BeamProblem:
     an inclusion the mesh follows its ends (as ``follow_inclusion``). On the experiment
     beam 100 x 8 x 3 cells graded 3 are 2.5 um rms from 400 x 8 x 3 uniform ones, as
     close as 200 x 8 x 3 uniform, at the cost of 100 (benchmarks/mesh_convergence.py).
+    ``inclusion = "layer"``: a stiff layer of finite thickness (2 W_z at height C_z over x
+    in C_x -+ W_x, full width) meshed as cells of its own, keeping its own bending (a
+    membrane has none: a 0.5 mm layer 300 times stiffer than the matrix carries about a
+    quarter of the section's bending stiffness, which a membrane leaves out): node planes
+    on its faces follow C_z -+ W_z at every parameter set (so C_z and W_z are smooth
+    unknowns with no cell partly inside), with ``layer_cells`` cells through it; the
+    mesh's other z planes stay as ``mesh`` and ``z_breaks`` give them.
     ``element``: ``"hex8"`` (default) or ``"hex8i"``, hex8 with incompatible modes
     (:data:`fem.element.ELEMENTS`): hex8 locks in bending, hex8i does not. On the experiment
     beam it pays with 6 cells through the thickness, not with 3 (benchmarks/
@@ -145,6 +152,7 @@ class BeamProblem:
     follow_inclusion: bool = False
     grading: float = 0.0
     element: str = "hex8"
+    layer_cells: int = 2
 
     def __post_init__(self) -> None:
         for k in ("length", "width", "thickness"):
@@ -174,9 +182,12 @@ class BeamProblem:
         object.__setattr__(self, "defaults", dict(self.defaults))
         if self.follow_inclusion and self.inclusion is None:
             raise InputError("follow_inclusion needs an inclusion")
-        if self.inclusion not in (None, "box", "membrane"):
-            raise InputError(f"unknown inclusion kind {self.inclusion!r}: use 'box' or "
-                             "'membrane'")
+        if self.inclusion not in (None, "box", "membrane", "layer"):
+            raise InputError(f"unknown inclusion kind {self.inclusion!r}: use 'box', "
+                             "'membrane' or 'layer'")
+        if isinstance(self.layer_cells, bool) or not isinstance(self.layer_cells, int) \
+                or self.layer_cells < 1:
+            raise InputError(f"layer_cells must be an integer >= 1, got {self.layer_cells!r}")
         g = self.grading
         if isinstance(g, bool) or not isinstance(g, (int, float)) or not np.isfinite(g) \
                 or g < 0:
@@ -260,6 +271,24 @@ def _lift_curve(p: "BeamProblem"):
     return lambda x: f(np.clip(x, t[0], t[-1]))
 
 
+def _layer_planes(zs: np.ndarray, z0: float, z1: float, cells: int, H: float) -> np.ndarray:
+    """Node planes through the thickness with a layer [z0, z1] meshed by ``cells`` cells of
+    its own: the planes ``zs`` outside it (a plane closer than a third of the nearest
+    layer cell to a face is dropped, so no sliver cell forms), the layer's own inside."""
+    h = (z1 - z0) / cells
+    tol = max(h / 3.0, 1e-9 * H)
+    out = [z for z in zs if z < z0 - tol or z > z1 + tol]
+    out += list(np.linspace(z0, z1, cells + 1))
+    if z0 > 1e-9 * H:
+        out.append(0.0)
+    if z1 < H * (1 - 1e-9):
+        out.append(H)
+    out = np.unique(np.round(out, 12))
+    # the specimen's own faces stay where they are even when a layer face is close to one
+    # (the layer then starts at the face)
+    return out[(out >= 0) & (out <= H)]
+
+
 def _follow(xs: np.ndarray, ends: Sequence[float], fixed: Sequence[float]) -> np.ndarray:
     """Planes ``xs`` with the nearest plane moved onto each of ``ends`` (never an end
     plane or a ``fixed`` break; a plane is inserted when no movable plane lies within
@@ -328,11 +357,26 @@ class ForwardModel:
 
     def _mesh_key(self, params: Mapping[str, float] | None) -> tuple[float, ...]:
         p = self.problem
+        layer = self._layer_faces(params) if p.inclusion == "layer" else ()
         if not (p.follow_inclusion or (p.grading > 0 and p.inclusion is not None)):
-            return ()
+            return () if not layer else (None, None) + layer
         full = self.parameters(params)
         c, w = full["C_x"], max(full["W_x"], 0.0)
-        return (round(c - w, 9), round(c + w, 9))
+        return (round(c - w, 9), round(c + w, 9)) + layer
+
+    def _layer_faces(self, params: Mapping[str, float] | None) -> tuple[float, float]:
+        """A layer's bottom and top faces (mm), inside the specimen."""
+        p = self.problem
+        full = self.parameters(params)
+        if full.get("C_z") is None or full.get("W_z") is None:
+            raise InputError("a layer needs C_z and W_z (its mid-height and half-thickness, "
+                             "mm)")
+        cz, wz = full["C_z"] + full["membrane_dz"], full["W_z"]
+        z0, z1 = cz - wz, cz + wz
+        if not (wz > 0 and z0 >= -1e-9 and z1 <= p.thickness + 1e-9):
+            raise InputError(f"the layer's faces z = {z0:g} and {z1:g} mm must lie inside the "
+                             f"specimen's thickness [0, {p.thickness:g}] mm with W_z > 0")
+        return (round(max(z0, 0.0), 9), round(min(z1, p.thickness), 9))
 
     def _mesh_entry(self, params: Mapping[str, float] | None = None) -> dict[str, Any]:
         """The cache entry (mesh and its shared solver caches) of a parameter set: one for
@@ -346,16 +390,19 @@ class ForwardModel:
             nx, ny, nz = p.mesh
             xb = [b for s in p.supports for b in (s.x_min, s.x_max)] + list(p.x_breaks)
             if p.grading > 0:
-                at = [b for b in list(xb) + list(key)
+                at = [b for b in list(xb) + [v for v in key[:2] if v is not None]
                       if 1e-9 * p.length < b < p.length * (1 - 1e-9)]
                 # the nearest plane moves onto each break (the cells there are small)
                 xs = _follow(graded_planes(nx, p.length, at, p.grading,
                                            GRADING_SCALE * p.thickness), xb, ())
             else:
                 xs = _planes(nx, p.length, xb)
-            if key:
-                xs = _follow(xs, key, xb)
+            ends = [v for v in key[:2] if v is not None]
+            if ends:
+                xs = _follow(xs, ends, xb)
             zs = _planes(nz, p.thickness, p.z_breaks)
+            if p.inclusion == "layer":
+                zs = _layer_planes(zs, key[2], key[3], p.layer_cells, p.thickness)
             while len(meshes) >= 3:
                 meshes.pop(next(iter(meshes)))
             meshes[key] = {"mesh": box_mesh(p.length, p.width, p.thickness, len(xs) - 1, ny,
@@ -417,6 +464,9 @@ class ForwardModel:
             cz = params.get("C_z")
             if cz is not None:
                 cz = cz + params["membrane_dz"]
+        if p.inclusion == "layer" and cz is None:
+            raise InputError("a layer needs C_z and W_z (its mid-height and half-thickness, "
+                             "mm)")
         if p.inclusion == "membrane":
             if cz is None or params.get("W_z") is None:
                 raise InputError("a membrane needs C_z and W_z (its mid-height and "

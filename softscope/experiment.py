@@ -338,13 +338,40 @@ class Diagnosis(_Strict):
 
 
 class Membrane(_Strict):
-    """A thin stiff layer spanning the width, on the bottom face, centred at x."""
+    """A stiff layer spanning the width, on the bottom face, centred at x.
+
+    ``model``: how the FE model represents it: ``"membrane"`` (a film embedded in the
+    cells, with no bending stiffness of its own), ``"layer"`` (cells of its own, node planes
+    on its faces: it keeps its own bending), or ``"auto"`` (default): the layer when its
+    own bending is more than :data:`LAYER_BENDING_SHARE` of the section's at the moduli's
+    prior ratio, the membrane otherwise (:meth:`Experiment.inclusion_model` says which and
+    why)."""
 
     length_mm: PositiveFloat
     width_mm: PositiveFloat
     thickness_mm: PositiveFloat
     center_x_mm: FiniteFloat
     face: Literal["bottom"] = "bottom"
+    model: Literal["auto", "membrane", "layer"] = "auto"
+
+
+#: a stiff layer whose own bending is more than this share of the composite section's
+#: bending stiffness is modelled as a layer of cells, not as a membrane (``model = "auto"``)
+LAYER_BENDING_SHARE = 0.02
+
+
+def own_bending_share(thickness_mm: float, layer_mm: float, ratio: float) -> float:
+    """The share of a bottom layer's own bending (E_a t^3 / 12) in the bending stiffness of
+    the composite section (matrix of thickness H over a layer of thickness t, moduli ratio
+    E_a / E_b, plane sections, about the composite's neutral axis)."""
+    H, t, k = float(thickness_mm), float(layer_mm), float(ratio)
+    hm = H - t
+    za, zm = t / 2, t + hm / 2
+    ea, em = k * t, hm
+    zn = (ea * za + em * zm) / (ea + em)
+    own = k * t ** 3 / 12
+    total = own + ea * (za - zn) ** 2 + hm ** 3 / 12 + em * (zm - zn) ** 2
+    return own / total
 
 
 class StiffBox(_Strict):
@@ -650,15 +677,54 @@ class Experiment(_Strict):
             out.append(hi if hi <= centre else lo)
         return tuple(out)
 
+    def _prior(self, name: str) -> float | None:
+        """A parameter's known value, else its unknown range's geometric mean (log) or
+        midpoint; None if neither."""
+        from fem.forward import ALIASES
+
+        for k in self.known:
+            if ALIASES.get(k.name, k.name) == name:
+                return float(k.value)
+        for u in self.unknowns:
+            if u.canonical == name:
+                return math.sqrt(u.low * u.high) if u.scale == "log" else 0.5 * (u.low + u.high)
+        return None
+
+    def inclusion_model(self) -> tuple[str, str]:
+        """How ``[membrane]`` is modelled (``"membrane"`` or ``"layer"``) and why."""
+        m = self.membrane
+        if m is None:
+            raise InputError("the experiment has no [membrane]")
+        ea, eb = self._prior("E_a"), self._prior("E_b")
+        ratio = ea / eb if ea and eb else None
+        share = None if ratio is None else own_bending_share(self.specimen.thickness_mm,
+                                                              m.thickness_mm, ratio)
+        if m.model != "auto":
+            why = "membrane.model = " + repr(m.model)
+            if share is not None:
+                why += f" (its own bending: {100 * share:.2g} % of the section's)"
+            return m.model, why
+        if share is None:
+            return "membrane", "no prior ratio E_a/E_b: a membrane"
+        kind = "layer" if share > LAYER_BENDING_SHARE else "membrane"
+        return kind, (f"a {m.thickness_mm:g} mm layer at E_a/E_b ~ {ratio:.3g} (the prior's "
+                      f"centre) carries {100 * share:.2g} % of the section's bending "
+                      f"stiffness by its own bending: "
+                      + ("modelled as a layer of cells (a membrane has no bending of its "
+                         "own)" if kind == "layer" else
+                         f"below {100 * LAYER_BENDING_SHARE:g} %, so a membrane"))
+
     def inclusion(self) -> tuple[str | None, dict[str, float], list[float]]:
-        """Inclusion kind (``"membrane"``, ``"box"`` or None), its geometry parameters (mm)
-        and z planes. A membrane is a film embedded as a membrane (fem.membrane): it needs
-        no node planes."""
+        """Inclusion kind (``"membrane"``, ``"layer"``, ``"box"`` or None), its geometry
+        parameters (mm) and z planes. A membrane is a film embedded as a membrane
+        (fem.membrane): it needs no node planes; a layer's planes follow its faces (see
+        :meth:`inclusion_model` for the choice)."""
         if self.membrane is not None:
             m = self.membrane
             t = m.thickness_mm
-            return "membrane", {"C_x": m.center_x_mm, "W_x": m.length_mm / 2, "C_z": t / 2,
-                                "W_z": t / 2}, []
+            kind, _ = self.inclusion_model()
+            return kind, {"C_x": m.center_x_mm, "W_x": m.length_mm / 2, "C_z": t / 2,
+                          "W_z": t / 2}, []
         if self.stiff_box is not None:
             b = self.stiff_box
             return "box", {"C_x": 0.5 * (b.x_min_mm + b.x_max_mm),

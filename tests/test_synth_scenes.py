@@ -23,8 +23,12 @@ def test_effects_parse_on_off_values_and_none():
     # the seven concealed effects of the spec, and the out-of-library one the diagnosis
     # must call unexplained (a pin glued off its stated position), each with a default
     assert set(EFFECTS) == {"gravity", "clamp_slip", "viscoelastic", "compressibility",
-                            "actuator_error", "membrane_offset", "camera_time_offset",
-                            "pin_misplaced"}
+                            "actuator_error", "actuator_offset", "membrane_offset",
+                            "camera_time_offset", "pin_misplaced"}
+    from data_synth.truth import effect_parameters
+
+    sc = scene_from_name("experiment-beam", {}, {"actuator_offset": -1.0})
+    assert effect_parameters(sc) == {"lift_offset": -1.0}
     assert all(e.default != 0 for e in EFFECTS.values())
 
 

@@ -141,7 +141,8 @@ class PipelineModel:
         it: the stiff layer all but vanishes), and the response to the height is far from
         the physical one."""
         dz = float(params.get("membrane_dz", 0.0) or 0.0)
-        if dz == 0.0 or fm.problem.inclusion == "membrane":  # embedded at any height
+        if dz == 0.0 or fm.problem.inclusion in ("membrane", "layer"):
+            # embedded at any height / a layer whose planes follow it
             return fm
         full = fm.parameters({k: v for k, v in params.items() if not k.startswith("_")})
         cz, wz = full.get("C_z"), full.get("W_z")

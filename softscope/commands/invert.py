@@ -641,6 +641,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                    "n_observed": obs.n_observed, "n_missing": obs.n_missing},
         "model": {"mesh": list(problem.mesh), "levels": levels,
                   "material": problem.material, "inclusion": problem.inclusion,
+                  **({} if exp.membrane is None else
+                     {"inclusion_model_why": exp.inclusion_model()[1]}),
                   "blend": problem.blend, "grading": problem.grading,
                   "element": problem.element, "z_planes": z_planes,
                   "z_breaks": list(problem.z_breaks),
