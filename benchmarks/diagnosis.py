@@ -27,7 +27,7 @@ own set-up (:func:`variant_scene`): no load cell (video alone), the actuator gri
 centre section (a 2 mm slab) with the lift measured from the gripped rest state, 19 pins at
 mid-thickness on the front face, painted dots under another light and a slight defocus,
 60 frames at 30 fps, 1280 x 800, and a truth on another element (hex8i) and mesh
-(240 x 10 x 5) than any inversion mesh; on the membrane beam (a 0.5 mm layer meshed as
+(160 x 8 x 4, the layer in 4 cells of its own) than any inversion mesh; on the membrane beam (a 0.5 mm layer meshed as
 cells in the truth: the paper's "equivalent layer", E_b, E_a and the half-length W_x
 unknown) and on the homogeneous beam (E_b alone). Cases: each effect the set-up allows,
 gravity with a real actuator offset (that file then says the lift is referenced to a
@@ -181,7 +181,7 @@ def row_of(name: str, effects: dict[str, float], diag: dict[str, Any], tp: dict[
 
 
 #: the variants' recording: the paper's own set-up (see the module docstring)
-VARIANT_TRUTH_MESH = (240, 10, 5)
+VARIANT_TRUTH_MESH = (160, 8, 4)
 VARIANT_LAYER_MM = 0.5
 
 
