@@ -577,11 +577,38 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
         if ranges and (len(fam) >= 2 or not connected):
             eqs.append(Equivalence(len(fam), delta, ranges, tuple(t.trial_id for t in fam),
                                    connected))
+    eqs = merge_equivalences(eqs)
     return IdentifiabilityReport(
         estimates=estimates, flat_directions=tuple(flats), combinations=tuple(combos),
         equivalences=tuple(eqs), chi2=chi2, dof=dof, singular_values=tuple(float(x) for x in s),
         coordinates=tuple(labels), covariance_z=cov, delta_chi2=delta, notes=tuple(notes),
         space=space)
+
+
+def merge_equivalences(eqs: Sequence[Equivalence]) -> list[Equivalence]:
+    """One family per optimum: families whose parameter ranges overlap in every parameter
+    they share are the same optimum seen in pieces (a curved valley splits it when the
+    points are grouped by the Jacobian's stiff directions), and are merged; the best
+    point's own family stays first."""
+    out: list[Equivalence] = []
+    for q in eqs:
+        for i, o in enumerate(out):
+            common = set(o.ranges) & set(q.ranges)
+            if common and all(q.ranges[n][0] <= o.ranges[n][1] and o.ranges[n][0] <=
+                              q.ranges[n][1] for n in common):
+                rng = {n: (min(o.ranges.get(n, q.ranges.get(n))[0],
+                               q.ranges.get(n, o.ranges.get(n))[0]),
+                           max(o.ranges.get(n, q.ranges.get(n))[1],
+                               q.ranges.get(n, o.ranges.get(n))[1]))
+                       for n in set(o.ranges) | set(q.ranges)}
+                out[i] = Equivalence(o.n_points + q.n_points, o.delta_chi2, rng,
+                                     o.trial_ids + q.trial_ids, o.connected or q.connected)
+                break
+        else:
+            out.append(q)
+    if len(out) < len(eqs):
+        return merge_equivalences(out)   # a merged range can now overlap another
+    return out
 
 
 def _shift_combinations(combinations: Sequence[Combination],

@@ -219,3 +219,16 @@ def test_optimize_never_simulates_outside_the_constraints_and_picks_the_labellin
     assert all(sp.feasible(np.asarray(t.z)) for t in res.trials)
     assert {t.phase for t in res.trials} >= {"design", "bo", "polish"}
     np.testing.assert_allclose([res.best_params["a"], res.best_params["b"]], want, atol=1e-4)
+
+
+def test_equivalent_optima_seen_in_pieces_are_reported_once():
+    from inversion.identifiability import Equivalence, merge_equivalences
+
+    pieces = [Equivalence(3, 1.0, {"E_b": (1.0, 2.0), "E_a": (10.0, 20.0)}, (1, 2, 3)),
+              Equivalence(2, 1.0, {"E_b": (1.8, 3.0), "E_a": (19.0, 30.0)}, (4, 5), False),
+              Equivalence(2, 1.0, {"E_b": (2.9, 4.0), "E_a": (29.0, 40.0)}, (6, 7), False),
+              Equivalence(2, 1.0, {"E_b": (9.0, 9.5), "E_a": (5.0, 6.0)}, (8, 9), False)]
+    out = merge_equivalences(pieces)
+    assert len(out) == 2
+    assert out[0].ranges == {"E_b": (1.0, 4.0), "E_a": (10.0, 40.0)} and out[0].connected
+    assert out[0].n_points == 7 and out[1].trial_ids == (8, 9) and not out[1].connected
