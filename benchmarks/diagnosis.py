@@ -24,8 +24,8 @@ chi2_after_median=<x>``.
 
 ``--variants``: the same questions on recordings unlike data_synth's defaults, of the paper's
 own set-up (:func:`variant_scene`): no load cell (video alone), the actuator gripping the
-centre section (a 2 mm slab) with the lift measured from the gripped rest state, 19 pins at
-mid-thickness on the front face, painted dots under another light and a slight defocus,
+centre section (a 1 mm slab) with the lift measured from the gripped rest state, 18 pins at
+mid-thickness on the front face (19 would put one under the grip), painted dots under another light and a slight defocus,
 60 frames at 30 fps, 1280 x 800, and a truth on another element (hex8i) and mesh
 (160 x 8 x 4, the layer in 4 cells of its own) than any inversion mesh; on the membrane beam (a 0.5 mm layer meshed as
 cells in the truth: the paper's "equivalent layer", E_b, E_a and the half-length W_x
@@ -195,10 +195,12 @@ def variant_scene(beam: str, effects: dict[str, float], lift_reference: str = "g
 
     sc = experiment_beam(membrane=beam == "membrane")
     L = sc.geometry.length_mm
+    # 18 pins: 19 evenly spaced would put one under the grip's jaws at the centre
     pins = tuple((float(x), 0.0, sc.geometry.thickness_mm / 2)
-                 for x in np.linspace(10.0, L - 10.0, 19))
+                 for x in np.linspace(12.0, L - 12.0, 18))
     rig = dataclasses.replace(sc.rig, clamps=(Clamp(0.0, 10.0), Clamp(L - 10.0, L),
-                                              Clamp(49.0, 51.0, "lift")), pusher=None)
+                                              Clamp(49.5, 50.5, "lift")), pusher=None,
+                              jaw_overhang_mm=1.0)
     sc = dataclasses.replace(
         sc, rig=rig, pins=Pins(material_mm=pins, radius_mm=0.8, albedo=0.12,
                                style="painted"),
@@ -213,7 +215,7 @@ def variant_scene(beam: str, effects: dict[str, float], lift_reference: str = "g
             {"E_a": (1.0e7, 1.0e9, "log"), "W_x": (15.0, 25.0, "linear")}
             if beam == "membrane" else {}),
         description="both ends clamped over 10 mm; an actuator grips the centre (x in "
-                    "[49, 51] mm) and lifts it; no load cell")
+                    "[49.5, 50.5] mm) and lifts it; no load cell")
     return sc.validate()
 
 

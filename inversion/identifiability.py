@@ -549,20 +549,13 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
     # the same stiff coordinates (s_k v_k . dz small); a point that fits as well but differs
     # in a stiff coordinate is a different optimum (e.g. the two materials' labels swapped)
     W = s[stiff_idx, None] * Vt[stiff_idx] if stiff_idx else np.zeros((0, p))
-    zbest_a = za.copy()
-    families: list[tuple[bool, list[Trial]]] = []
-    rest = list(close)
-    ref, first = zbest_a, True
-    while rest:
-        fam, other = [], []
-        for t in rest:
-            d = W @ (np.asarray(t.z, dtype=float)[active] - ref)
-            (fam if float(d @ d) <= 4.0 * delta else other).append(t)
-        if fam:
-            families.append((first, fam))
-        if not other:
-            break
-        ref, first, rest = np.asarray(other[0].z, dtype=float)[active], False, other
+    # single linkage: a point within 4 delta (in the stiff coordinates) of any member joins
+    # its family, so a curved valley is one optimum however far its ends lie apart in the
+    # Jacobian's linear picture (grouped by distance to one reference point, one optimum
+    # came out as 15 "equivalence" lines); the best point's family first
+    pts = [W @ (np.asarray(t.z, dtype=float)[active] - za) for t in close]
+    families: list[tuple[bool, list[Trial]]] = [
+        (best, [close[j] for j in idx]) for best, idx in linked_families(pts, 4.0 * delta)]
     for connected, fam in families:
         Zc = np.array([t.z for t in fam])
         ranges = {}
@@ -577,7 +570,6 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
         if ranges and (len(fam) >= 2 or not connected):
             eqs.append(Equivalence(len(fam), delta, ranges, tuple(t.trial_id for t in fam),
                                    connected))
-    eqs = merge_equivalences(eqs)
     return IdentifiabilityReport(
         estimates=estimates, flat_directions=tuple(flats), combinations=tuple(combos),
         equivalences=tuple(eqs), chi2=chi2, dof=dof, singular_values=tuple(float(x) for x in s),
@@ -585,29 +577,34 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
         space=space)
 
 
-def merge_equivalences(eqs: Sequence[Equivalence]) -> list[Equivalence]:
-    """One family per optimum: families whose parameter ranges overlap in every parameter
-    they share are the same optimum seen in pieces (a curved valley splits it when the
-    points are grouped by the Jacobian's stiff directions), and are merged; the best
-    point's own family stays first."""
-    out: list[Equivalence] = []
-    for q in eqs:
-        for i, o in enumerate(out):
-            common = set(o.ranges) & set(q.ranges)
-            if common and all(q.ranges[n][0] <= o.ranges[n][1] and o.ranges[n][0] <=
-                              q.ranges[n][1] for n in common):
-                rng = {n: (min(o.ranges.get(n, q.ranges.get(n))[0],
-                               q.ranges.get(n, o.ranges.get(n))[0]),
-                           max(o.ranges.get(n, q.ranges.get(n))[1],
-                               q.ranges.get(n, o.ranges.get(n))[1]))
-                       for n in set(o.ranges) | set(q.ranges)}
-                out[i] = Equivalence(o.n_points + q.n_points, o.delta_chi2, rng,
-                                     o.trial_ids + q.trial_ids, o.connected or q.connected)
-                break
-        else:
-            out.append(q)
-    if len(out) < len(eqs):
-        return merge_equivalences(out)   # a merged range can now overlap another
+def linked_families(points: Sequence[np.ndarray], radius2: float
+                    ) -> list[tuple[bool, list[int]]]:
+    """Single-linkage families of ``points`` (stiff coordinates relative to the best
+    point, which is the origin): a point within ``sqrt(radius2)`` of any member joins its
+    family. Returns (holds the best point, member indices), the best point's family first
+    (possibly with no evaluated member)."""
+    if not len(points):
+        return []
+    label = [-1] * len(points)
+    out: list[tuple[bool, list[int]]] = []
+    for seed in [None] + list(range(len(points))):
+        if seed is not None and label[seed] >= 0:
+            continue
+        members = [] if seed is None else [seed]
+        if seed is not None:
+            label[seed] = len(out)
+        frontier = [None] if seed is None else [seed]
+        while frontier:
+            f = frontier.pop()
+            ref = np.zeros_like(np.asarray(points[0], float)) if f is None else points[f]
+            for j, q in enumerate(points):
+                d = np.asarray(q, float) - ref
+                if label[j] < 0 and float(d @ d) <= radius2:
+                    label[j] = len(out)
+                    members.append(j)
+                    frontier.append(j)
+        if members:
+            out.append((seed is None, sorted(members)))
     return out
 
 

@@ -221,14 +221,13 @@ def test_optimize_never_simulates_outside_the_constraints_and_picks_the_labellin
     np.testing.assert_allclose([res.best_params["a"], res.best_params["b"]], want, atol=1e-4)
 
 
-def test_equivalent_optima_seen_in_pieces_are_reported_once():
-    from inversion.identifiability import Equivalence, merge_equivalences
+def test_one_optimum_along_a_curved_valley_is_one_family_a_separate_one_stays():
+    from inversion.identifiability import linked_families
 
-    pieces = [Equivalence(3, 1.0, {"E_b": (1.0, 2.0), "E_a": (10.0, 20.0)}, (1, 2, 3)),
-              Equivalence(2, 1.0, {"E_b": (1.8, 3.0), "E_a": (19.0, 30.0)}, (4, 5), False),
-              Equivalence(2, 1.0, {"E_b": (2.9, 4.0), "E_a": (29.0, 40.0)}, (6, 7), False),
-              Equivalence(2, 1.0, {"E_b": (9.0, 9.5), "E_a": (5.0, 6.0)}, (8, 9), False)]
-    out = merge_equivalences(pieces)
-    assert len(out) == 2
-    assert out[0].ranges == {"E_b": (1.0, 4.0), "E_a": (10.0, 40.0)} and out[0].connected
-    assert out[0].n_points == 7 and out[1].trial_ids == (8, 9) and not out[1].connected
+    # points 0-5 curve away from the best point (the origin) in small steps: one family,
+    # though the far end is 5 steps away; points 6-7 are a separate optimum
+    arc = [np.array([0.6 * k, 0.05 * k * k]) for k in range(1, 6)] + [np.array([0.3, -0.6])]
+    far = [np.array([10.0, 10.0]), np.array([10.5, 10.2])]
+    fams = linked_families(arc + far, 1.0)
+    assert fams == [(True, [0, 1, 2, 3, 4, 5]), (False, [6, 7])]
+    assert linked_families([np.array([5.0, 0.0])], 1.0) == [(False, [0])]
