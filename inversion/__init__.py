@@ -26,7 +26,7 @@ _EXPORTS = {
     "Combination": "identifiability", "Equivalence": "identifiability",
     "FlatDirection": "identifiability", "IdentifiabilityReport": "identifiability",
     "ParameterEstimate": "identifiability", "analyze": "identifiability",
-    "Journal": "journal",
+    "Journal": "journal", "JournalError": "journal", "JournalMismatch": "journal",
     "ObservationBlock": "observations", "Observations": "observations",
     "PredictionError": "observations",
     "BayesOptimizer": "optimizer",
@@ -54,7 +54,7 @@ def __dir__():
 __all__ = [
     "BayesOptimizer", "Categorical", "Combination", "DaskExecutor", "Equivalence",
     "FlatDirection", "IdentifiabilityReport", "Integer", "InversionResult", "Journal",
-    "ObservationBlock", "Observations", "Outcome", "ParameterEstimate", "PolishResult",
+    "JournalError", "JournalMismatch", "ObservationBlock", "Observations", "Outcome", "ParameterEstimate", "PolishResult",
     "PredictionError", "ProcessExecutor", "Progress", "RandomForestSurrogate", "Real",
     "SerialExecutor", "Space", "Trial", "analyze", "draw_temperatures", "expected_improvement",
     "finite_difference_jacobian", "log_mgf", "lower_confidence_bound", "make_executor",

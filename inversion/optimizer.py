@@ -130,8 +130,14 @@ class BayesOptimizer:
                  "temperature": self.temperature, "kappa": self.kappa,
                  "n_estimators": self.n_estimators}
             m.update(meta or {})
-            self.journal.check_or_write_meta(m)
-            for t in self.journal.load():
+            try:
+                self.journal.check_or_write_meta(m)
+                loaded = self.journal.load()
+            except Exception:
+                if not isinstance(journal, Journal):   # opened here: closed here
+                    self.journal.close()
+                raise
+            for t in loaded:
                 self._trials[t.trial_id] = t
             if self._trials:
                 self._next_batch = max(t.batch for t in self._trials.values()) + 1

@@ -32,7 +32,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -166,6 +166,16 @@ class TrackedFrameModel:
         out["pins"], _ = self._registered(self.pins(out))
         return out
 
+    def describe(self) -> dict[str, Any]:
+        """The settings its predictions depend on beyond the observations (see
+        :func:`model_description`): the FE model's, the tracked points at rest, the roll
+        rule's actuator, the pins' height and normals' signs, whether the registration is
+        profiled against observations."""
+        return {"type": type(self).__name__, "model": model_description(self.model),
+                "tracked_points_rest": _canonical(self.X), "actuator_x": self.actuator_x,
+                "pin_height": self.pin_height, "normal_sign": _canonical(self.normal_sign),
+                "profiled_registration": self.y is not None}
+
     def registration(self, params: dict) -> dict[str, Any]:
         """The roll rule's angle and the refined rigid motion at ``params``."""
         from tracking.register import actuator_roll_angle
@@ -177,6 +187,111 @@ class TrackedFrameModel:
         return {"rule_roll_deg": float(np.degrees(roll)),
                 "rotation_deg": [float(v) for v in np.degrees(q[:3])],
                 "translation_mm": [float(v) for v in q[3:]]}
+
+
+def _canonical(v: Any) -> Any:
+    """``v`` as plain JSON values, the same for equal values: a dataclass as its type name
+    and every field, a mapping with sorted string keys, sequences and arrays as lists, a
+    non-finite float as its name."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {"type": type(v).__name__,
+                **{f.name: _canonical(getattr(v, f.name)) for f in dataclasses.fields(v)}}
+    if isinstance(v, np.ndarray):
+        return _canonical(v.tolist())
+    if isinstance(v, np.generic):
+        return _canonical(v.item())
+    if isinstance(v, dict) or hasattr(v, "items"):
+        return {str(k): _canonical(x) for k, x in sorted(v.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(v, (list, tuple)):
+        return [_canonical(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return repr(v)
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    if callable(v):
+        return f"{getattr(v, '__module__', '')}.{getattr(v, '__qualname__', repr(v))}"
+    return repr(v)
+
+
+def model_description(model: Any) -> dict[str, Any]:
+    """What the simulated predictions of ``model`` depend on, as canonical JSON: every
+    field of its FE problem (:class:`fem.forward.BeamProblem`: geometry, mesh, supports,
+    load history, pins, material, inclusion, known values and defaults, grading, element,
+    ...) and, for a :class:`TrackedFrameModel`, the observation model's settings. The
+    observations themselves are not part of it (the journal keys them separately)."""
+    if hasattr(model, "describe"):
+        return model.describe()
+    problem = getattr(model, "problem", None)
+    if problem is None:
+        raise TypeError(f"cannot describe a forward model of type {type(model).__name__}")
+    return {"type": type(model).__name__, "problem": _canonical(problem)}
+
+
+def model_key(model: Any) -> dict[str, Any]:
+    """The journal's key of ``model``: the SHA-256 of its canonical
+    :func:`model_description`, and the description (to name what differs)."""
+    desc = model_description(model)
+    text = json.dumps(desc, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return {"sha256": hashlib.sha256(text.encode()).hexdigest(), "description": desc}
+
+
+#: words for the fields of a model description, in a message about what differs
+_MODEL_WORDS = {"length": "specimen length", "width": "specimen width",
+                "thickness": "specimen thickness", "lift_times": "load history",
+                "lift_mm": "load history", "frame_times": "frame times",
+                "defaults": "defaults (known values, inclusion geometry, nu)",
+                "tracked_points_rest": "pins", "normal_sign": "pins",
+                "actuator_x": "actuator position", "pin_height": "pins' height",
+                "profiled_registration": "registration"}
+
+
+def _model_differences(old: Any, new: Mapping[str, Any]) -> list[str]:
+    """The names of the description fields in which ``old`` and ``new`` differ (the FE
+    problem's fields and the observation model's)."""
+    def flat(d: Any) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if not isinstance(d, dict):
+            return out
+        for k, v in d.items():
+            if k in ("model", "problem") and isinstance(v, dict):
+                out.update(flat(v))
+            elif k != "type":
+                out[k] = v
+        return out
+
+    a, b = flat(old), flat(new)
+    names = []
+    for k in sorted(set(a) | set(b)):
+        if a.get(k, _ABSENT) != b.get(k, _ABSENT):
+            w = _MODEL_WORDS.get(k, k)
+            if w not in names:
+                names.append(w)
+    return names
+
+
+_ABSENT = object()
+
+
+def _model_mismatch(exc: Any, out: Path) -> Any:
+    """The journal's model differs from this run's: a :class:`inversion.JournalMismatch`
+    whose message says what differs and what to do."""
+    from inversion import JournalMismatch
+
+    old = exc.old if isinstance(exc.old, dict) else {}
+    afresh = (f"choose another --out (or remove {Path(exc.path).name} from {out}) to start "
+              "afresh")
+    if "sha256" not in old or "description" not in old:
+        why = ("the journal is of an older softscope, whose key recorded only part of the "
+               f"model, so its simulations cannot be shown to be of this one); {afresh}")
+    else:
+        diff = _model_differences(old["description"], exc.new["description"])
+        why = (f"the forward model differs in {', '.join(diff) or 'its description'}); "
+               f"resume it with the experiment and model options it was made with, or "
+               f"{afresh}")
+    msg = f"journal {exc.path} was written by a different run: field 'model' differs ({why}"
+    return JournalMismatch(exc.path, exc.field, exc.old, exc.new, exc.recorded, message=msg)
 
 
 def observation_model(exp: Any, problem: Any, *, actuator_x: float | None = None,
@@ -483,11 +598,18 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
            frame: str = "auto",
            refine_mesh: tuple[int, int, int] | str | None = None,
            grading: float | None = None, element: str | None = None,
-           z_planes: Sequence[float] | None = None) -> dict[str, Any]:
+           z_planes: Sequence[float] | None = None,
+           journal_meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
-    ``progress`` is called with every :class:`inversion.Progress`.
+    ``progress`` is called with every :class:`inversion.Progress`. The journal records
+    the forward model's key (:func:`model_key`: the whole FE problem and the observation
+    model's settings); resuming a journal of another model, or of a softscope whose key
+    did not cover the whole model, raises :class:`inversion.JournalMismatch`.
+    ``journal_meta``: further fields the journal must record (a caller's own key of the
+    run: ``softscope run`` passes its stage key, so its journal continues only the same
+    run).
 
     Returns
     -------
@@ -585,22 +707,23 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         executor = scheduler if "://" in scheduler else f"tcp://{scheduler}"
     else:
         executor = "serial" if workers == 1 else "processes"
+    from inversion import JournalMismatch
+
     t0 = time.time()
-    res = optimize(model, space, obs, budget=budget, batch_size=batch, executor=executor,
-                   n_workers=None if scheduler or workers == 1 else workers, timeout=timeout,
-                   journal=str(journal), seed=seed, callback=progress, check=check,
-                   check_label=None if check is None else
-                   f"the {'x'.join(map(str, check.problem.mesh))} mesh",
-                   check_steps=check_steps,
-                   # a resumed run must simulate the same model as the journal's trials
-                   journal_meta={"model": {
-                       "mesh": list(problem.mesh), "levels": levels,
-                       "grading": problem.grading, "blend": problem.blend,
-                       "material": problem.material, "inclusion": problem.inclusion,
-                       # (absent = hex8: journals written before the choice existed)
-                       **({} if problem.element == "hex8" else
-                          {"element": problem.element}),
-                       **({} if not z_planes else {"z_planes": z_planes})}})
+    try:
+        res = optimize(model, space, obs, budget=budget, batch_size=batch, executor=executor,
+                       n_workers=None if scheduler or workers == 1 else workers,
+                       timeout=timeout, journal=str(journal), seed=seed, callback=progress,
+                       check=check, check_label=None if check is None else
+                       f"the {'x'.join(map(str, check.problem.mesh))} mesh",
+                       check_steps=check_steps,
+                       # a resumed run must simulate the same model as the journal's trials:
+                       # the key of the model's whole description
+                       journal_meta={"model": model_key(model), **(journal_meta or {})})
+    except JournalMismatch as exc:
+        if exc.field == "model":
+            raise _model_mismatch(exc, out) from None
+        raise
     wall = time.time() - t0
     frame_doc = {"rule": rule, "why": rule_why, "actuator_x_mm": act_x}
     if isinstance(model, TrackedFrameModel):
