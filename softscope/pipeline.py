@@ -6,10 +6,16 @@
 
 each writing into its own folder of ``out`` (the layout is in ``docs/pipeline.md``), and
 records in ``out/run.json`` a key per stage: the SHA-256 of everything the stage reads
-(input files by content, upstream outputs by content, the options, the softscope version).
-A stage whose key and outputs are already there is not run again, so a rerun after a change
-redoes only what the change touches, and a killed run resumes where it stopped (the
-inversion from its journal, without repeating a completed simulation).
+(input files by content, upstream outputs by content, the parts of the experiment file it
+reads, parsed, the options; never where the simulations run, and the softscope version),
+and the SHA-256 of each output it wrote. A stage whose key is unchanged and whose outputs
+are there with those checksums is not run again, so a rerun after a change redoes only
+what the change touches, a damaged output is made again, and a killed run resumes where it
+stopped (the inversion from its journal, without repeating a completed simulation).
+
+One ``softscope run`` at a time works in a run folder: it holds an exclusive lock on
+``out/.softscope.lock`` (with its PID in it) until it ends, however it ends; a second one
+on the same folder stops at once, naming the holder's PID.
 
 The same stages are the subcommands ``softscope calibrate``, ``track``, ``invert``,
 ``diagnose``, ``report`` and ``view``; this module only chains them and caches.
@@ -18,6 +24,7 @@ The same stages are the subcommands ``softscope calibrate``, ``track``, ``invert
 from __future__ import annotations
 
 import csv
+import errno
 import hashlib
 import json
 import os
@@ -38,6 +45,11 @@ __all__ = ["RunResult", "run", "STAGES", "load_run"]
 STAGES = ("calibrate", "track", "invert", "diagnose", "export", "report", "rerun")
 MANIFEST = "run.json"
 FORMAT = "softscope-run/1"
+#: the run folder's lock file (holds the PID of the softscope run working in it)
+LOCK = ".softscope.lock"
+#: options that say where and how fast the simulations run, never what they compute: in no
+#: stage's key
+EXECUTION = ("workers", "scheduler")
 
 
 # --------------------------------------------------------------------------- hashing
@@ -65,6 +77,41 @@ def digest(*items: Any) -> str:
             h.update(json.dumps(it, sort_keys=True, default=str).encode())
         h.update(b"\0")
     return h.hexdigest()
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    _hash_file(path, h)
+    return h.hexdigest()
+
+
+def _experiment_part(exp: Any, drop: Sequence[str] = (),
+                     drop_fields: Mapping[str, Sequence[str]] | None = None) -> dict[str, Any]:
+    """The parsed experiment file as canonical JSON values, without the tables ``drop``
+    and the fields ``drop_fields[table]``: a stage's key sees what the stage reads, not
+    the file's comments, layout or the tables it never reads."""
+    doc = exp.model_dump(mode="json")
+    for k in drop:
+        doc.pop(k, None)
+    for k, names in (drop_fields or {}).items():
+        if isinstance(doc.get(k), dict):
+            for n in names:
+                doc[k].pop(n, None)
+    return doc
+
+
+def _tracking_view(exp: Any) -> dict[str, Any]:
+    """What tracking reads of the experiment file: every field of
+    :class:`tracking.experiment.ExperimentInfo` (the tracked points at rest and their
+    names, the fixed supports, the actuator, the width, the frame rate), not its source."""
+    import dataclasses
+
+    from softscope.commands.invert import _canonical
+    from tracking.experiment import ExperimentInfo
+
+    info = ExperimentInfo.from_experiment(exp)
+    return {f.name: _canonical(getattr(info, f.name)) for f in dataclasses.fields(info)
+            if f.name != "source"}
 
 
 def _write_json(path: Path, doc: Any) -> None:
@@ -105,18 +152,71 @@ class RunResult:
 
 
 # --------------------------------------------------------------------------- manifest
+def _record_problem(rec: Any) -> str | None:
+    """What is wrong with one stage record of run.json (None: nothing)."""
+    if not isinstance(rec, dict):
+        return f"is {_type_name(rec)}, expected a table"
+    for k, kinds in (("key", str), ("status", str), ("error", str),
+                     ("started", (int, float)), ("wall_s", (int, float))):
+        if k in rec and (not isinstance(rec[k], kinds) or isinstance(rec[k], bool)):
+            return f"{k} is {_type_name(rec[k])}"
+    if "outputs" in rec and not (isinstance(rec["outputs"], list)
+                                 and all(isinstance(v, str) for v in rec["outputs"])):
+        return "outputs is not a list of file names"
+    if "sha256" in rec and not (isinstance(rec["sha256"], dict)
+                                and all(isinstance(v, str) for v in rec["sha256"].values())):
+        return "sha256 is not a table of checksums"
+    return None
+
+
+def _type_name(v: Any) -> str:
+    return {dict: "a table", list: "a list", str: "a string", bool: "a boolean",
+            type(None): "null"}.get(type(v), f"a {type(v).__name__}")
+
+
 class _Manifest:
+    """run.json: the options, inputs and stage records of a run folder. A record that is
+    not what softscope writes (a torn file, a record of the wrong type) is dropped, so
+    that its stage is redone, and said in :attr:`problems`; the others are kept."""
+
     def __init__(self, out: Path):
         self.path = out / MANIFEST
         self.doc: dict[str, Any] = {"format": FORMAT, "stages": {}}
-        if self.path.exists():
-            try:
-                doc = json.loads(self.path.read_text())
-            except (OSError, json.JSONDecodeError):
-                doc = None  # a torn manifest: every stage is redone (outputs are re-checked)
-            if isinstance(doc, dict) and doc.get("format") == FORMAT:
-                self.doc = doc
-                self.doc.setdefault("stages", {})
+        self.problems: list[str] = []
+        if not self.path.exists():
+            return
+        try:
+            doc = json.loads(self.path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            self.problems.append(f"cannot be read ({type(exc).__name__}: {exc})")
+            return
+        if not isinstance(doc, dict):
+            self.problems.append(f"is {_type_name(doc)}, expected a table")
+            return
+        if doc.get("format") != FORMAT:
+            self.problems.append(f"format is {doc.get('format')!r}, expected {FORMAT!r}")
+            return
+        stages = doc.get("stages", {})
+        if not isinstance(stages, dict):
+            self.problems.append(f"stages is {_type_name(stages)}, expected a table")
+            stages = {}
+        for name in list(stages):
+            why = _record_problem(stages[name])
+            if why is not None:
+                self.problems.append(f"stages.{name} {why}")
+                del stages[name]
+        self.doc = {**doc, "stages": stages}
+
+    def keep_damaged(self) -> Path | None:
+        """Copy a damaged run.json to run.json.bad (before it is rewritten)."""
+        if not self.problems or not self.path.is_file():
+            return None
+        bad = self.path.with_name(MANIFEST + ".bad")
+        try:
+            shutil.copyfile(self.path, bad)
+        except OSError:
+            return None
+        return bad
 
     def record(self, stage: str) -> dict[str, Any]:
         return self.doc["stages"].get(stage, {})
@@ -129,9 +229,116 @@ class _Manifest:
         _write_json(self.path, self.doc)
 
 
-def _fresh(rec: Mapping[str, Any], key: str, outputs: Iterable[Path]) -> bool:
-    return (rec.get("key") == key and rec.get("status") == "done"
-            and all(p.exists() for p in outputs))
+def _checksums(out: Path, outputs: Iterable[Path]) -> dict[str, str]:
+    """SHA-256 of each output that exists, by its name relative to ``out``."""
+    sums = {}
+    for p in outputs:
+        try:
+            sums[str(p.relative_to(out))] = _sha256(p)
+        except OSError:
+            pass            # not written: the stage is redone next time
+    return sums
+
+
+def _stale(rec: Mapping[str, Any], key: str, out: Path, outputs: Iterable[Path]
+           ) -> tuple[bool, str | None]:
+    """Whether a stage's cached outputs can be reused, and if they cannot although its key
+    is unchanged, why: an output missing, unreadable or changed since the stage wrote it
+    (its SHA-256 is not the one in run.json)."""
+    if rec.get("key") != key or rec.get("status") != "done":
+        return True, None
+    sums = rec.get("sha256")
+    if not isinstance(sums, dict):
+        return True, "run.json has no checksums of its outputs (an older softscope)"
+    for p in outputs:
+        rel = str(p.relative_to(out))
+        if not p.is_file():
+            return True, f"{rel} is missing"
+        try:
+            h = _sha256(p)
+        except OSError as exc:
+            return True, f"{rel} cannot be read ({exc.strerror or exc})"
+        if h != sums.get(rel):
+            return True, f"{rel} changed since the stage wrote it (its SHA-256 differs)"
+    return False, None
+
+
+#: what a journal field that differs means, in the message that the journal is stale
+_MISMATCH = {"observations": "other observations", "model": "another forward model",
+             "run_key": "other inputs or options", "seed": "another seed",
+             "batch_size": "another batch size", "space": "other unknowns or ranges"}
+
+
+def _frame_rule(traj: Path) -> list[str]:
+    """How the trajectories' frame was fixed (what the inversion, the diagnosis and the
+    export read of ``trajectories.npz``); before tracking, nothing."""
+    from softscope.commands.invert import frame_rule
+
+    if not traj.is_file():
+        return []
+    try:
+        return list(frame_rule(traj))
+    except InputError:
+        return ["unreadable"]          # the track stage is redone; its stage then says so
+
+
+# --------------------------------------------------------------------------- lock
+class _FolderLock:
+    """An exclusive lock on a run folder: ``fcntl.flock`` on ``out/.softscope.lock``, taken
+    without waiting, with the holder's PID written into the file. The operating system
+    releases it when the process ends, however it ends; :meth:`release` before that."""
+
+    def __init__(self, out: Path):
+        self.fd: int | None = None
+        self.warning: str | None = None
+        try:
+            import fcntl
+        except ImportError:             # not POSIX
+            self.warning = "file locks are not available on this system"
+            return
+        path = out / LOCK
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise InputError(f"--out {out}: cannot create the lock file {path.name} "
+                             f"({exc.strerror or exc})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                os.close(fd)            # a file system without locks (some network ones)
+                self.warning = f"cannot lock {path} ({exc.strerror or exc})"
+                return
+            pid = self._holder(fd)
+            os.close(fd)
+            raise InputError(f"run folder {out} is in use by softscope PID {pid} (wait for "
+                             "it to finish, or give another --out)") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+
+    @staticmethod
+    def _holder(fd: int) -> str:
+        """The PID the holder wrote (it writes it just after taking the lock)."""
+        for _ in range(40):
+            text = os.pread(fd, 64, 0).decode(errors="replace").strip()
+            if text:
+                return text
+            time.sleep(0.025)
+        return "(not yet recorded)"
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        import fcntl
+
+        try:
+            os.ftruncate(self.fd, 0)
+        except OSError:
+            pass
+        fcntl.flock(self.fd, fcntl.LOCK_UN)
+        os.close(self.fd)
+        self.fd = None
 
 
 # --------------------------------------------------------------------------- inputs
@@ -256,231 +463,278 @@ def run(experiment: str | Path, left: str | Path | None = None,
     elif not calib.exists():
         raise InputError(f"{calib}: calibration file not found")
 
-    man = _Manifest(out)
-    man.doc["inputs"] = {
-        "experiment": str(exp_path.resolve()), "left": str(left.resolve()),
-        "right": str(right.resolve()), "calib": str(calib.resolve()) if calib else None,
-        "calib_left": str(calib_left.resolve()) if calib is None else None,
-        "calib_right": str(calib_right.resolve()) if calib is None else None,
-        "force": str(force.resolve()) if force else None,
-        "truth": str(Path(truth).resolve()) if truth else None}
-    man.doc["options"] = {"workers": workers, "scheduler": scheduler, "budget": budget,
-                          "seed": seed, "mesh": list(mesh) if mesh else None,
-                          "levels": levels, "diagnose": diagnose, "alpha": alpha,
-                          "exclude": list(exclude)}
-    man.save()
-    from softscope import __version__
+    # one writer at a time: the lock is held until this function returns or raises
+    lock = _FolderLock(out)
+    if lock.warning:
+        say(f"[run] warning: {lock.warning}: a second softscope run on {out} would not "
+            "be stopped")
+    try:
+        man = _Manifest(out)
+        if man.problems:
+            bad = man.keep_damaged()
+            say(f"{man.path}: not a valid run record ({'; '.join(man.problems[:3])}"
+                f"{'; ...' if len(man.problems) > 3 else ''}): the stages concerned are redone"
+                + (f" (the damaged record is kept as {bad.name})" if bad else ""))
+        man.doc["inputs"] = {
+            "experiment": str(exp_path.resolve()), "left": str(left.resolve()),
+            "right": str(right.resolve()), "calib": str(calib.resolve()) if calib else None,
+            "calib_left": str(calib_left.resolve()) if calib is None else None,
+            "calib_right": str(calib_right.resolve()) if calib is None else None,
+            "force": str(force.resolve()) if force else None,
+            "truth": str(Path(truth).resolve()) if truth else None}
+        man.doc["options"] = {"workers": workers, "scheduler": scheduler, "budget": budget,
+                              "seed": seed, "mesh": list(mesh) if mesh else None,
+                              "levels": levels, "diagnose": diagnose, "alpha": alpha,
+                              "exclude": list(exclude)}
+        man.save()
+        from softscope import __version__
 
-    stages: dict[str, dict[str, Any]] = {}
+        stages: dict[str, dict[str, Any]] = {}
 
-    def stage(name: str, key: str, outputs: Sequence[Path], fn: Callable[[], Any],
-              detail: str) -> bool:
-        rec = man.record(name)
-        if name not in redo_set and _fresh(rec, key, outputs):
-            say(f"[{name}] cached ({detail})")
-            stages[name] = {**rec, "cached": True}
-            return False
-        say(f"[{name}] {detail} ...")
-        t0 = time.time()
-        man.set(name, key=key, status="running", started=t0)
-        try:
+        def stage(name: str, key: str, outputs: Sequence[Path], fn: Callable[[], Any],
+                  detail: str) -> bool:
+            rec = man.record(name)
+            if name not in redo_set:
+                stale, why = _stale(rec, key, out, outputs)
+                if not stale:
+                    say(f"[{name}] cached ({detail})")
+                    stages[name] = {**rec, "cached": True}
+                    return False
+                if why:
+                    say(f"[{name}] {why}: running the stage again")
+            say(f"[{name}] {detail} ...")
+            t0 = time.time()
+            man.set(name, key=key, status="running", started=t0)
             try:
-                fn()
-            except OSError as exc:
-                # a full disk, a read-only folder, a file-size limit: name what was being
-                # written (a failed write on an open file carries no file name)
-                if isinstance(exc, (FileNotFoundError, IsADirectoryError, NotADirectoryError)):
-                    raise
-                what = exc.filename or ", ".join(str(p) for p in outputs) or str(out)
-                raise ComputationError(
-                    f"[{name}] cannot write {what}: {exc.strerror or exc} (check the free "
-                    "space and permissions of the output folder; the finished stages are "
-                    "kept, and the same command resumes from here)") from None
-        except BaseException as exc:
-            status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
-            man.set(name, key=key, status=status, started=t0, wall_s=time.time() - t0,
-                    error=str(exc)[:500])
-            raise
-        rec = {"key": key, "status": "done", "started": t0, "wall_s": time.time() - t0,
-               "outputs": [str(p.relative_to(out)) for p in outputs]}
-        man.set(name, **rec)
-        stages[name] = {**rec, "cached": False}
-        say(f"[{name}] done in {rec['wall_s']:.1f} s")
-        return True
+                try:
+                    fn()
+                except OSError as exc:
+                    # a full disk, a read-only folder, a file-size limit: name what was being
+                    # written (a failed write on an open file carries no file name)
+                    if isinstance(exc, (FileNotFoundError, IsADirectoryError, NotADirectoryError)):
+                        raise
+                    what = exc.filename or ", ".join(str(p) for p in outputs) or str(out)
+                    raise ComputationError(
+                        f"[{name}] cannot write {what}: {exc.strerror or exc} (check the free "
+                        "space and permissions of the output folder; the finished stages are "
+                        "kept, and the same command resumes from here)") from None
+            except BaseException as exc:
+                status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+                man.set(name, key=key, status=status, started=t0, wall_s=time.time() - t0,
+                        error=str(exc)[:500])
+                raise
+            rec = {"key": key, "status": "done", "started": t0, "wall_s": time.time() - t0,
+                   "outputs": [str(p.relative_to(out)) for p in outputs],
+                   "sha256": _checksums(out, outputs)}
+            man.set(name, **rec)
+            stages[name] = {**rec, "cached": False}
+            say(f"[{name}] done in {rec['wall_s']:.1f} s")
+            return True
 
-    def bar(total: int, desc: str, unit: str):
-        return progress(total=total, desc=desc, unit=unit) if progress else None
+        def bar(total: int, desc: str, unit: str):
+            return progress(total=total, desc=desc, unit=unit) if progress else None
 
-    def wrap(desc: str, unit: str):
-        if not progress:
-            return None
-        return lambda it, total=None: progress(it, total=total, desc=desc, unit=unit)
+        def wrap(desc: str, unit: str):
+            if not progress:
+                return None
+            return lambda it, total=None: progress(it, total=total, desc=desc, unit=unit)
 
-    # ---- calibrate
-    cdir = out / "calibrate"
-    calib_json = cdir / "calib.json"
-    exports = [cdir / "stereo.yml", cdir / "calibration.toml"]
-    if calib is not None:
-        key = digest("calibrate-load", __version__, calib)
+        # ---- calibrate
+        cdir = out / "calibrate"
+        calib_json = cdir / "calib.json"
+        exports = [cdir / "stereo.yml", cdir / "calibration.toml"]
+        if calib is not None:
+            key = digest("calibrate-load", __version__, calib)
 
-        def do_calib() -> None:
-            from calibration.group import CameraGroup
+            def do_calib() -> None:
+                from calibration.group import CameraGroup
 
-            cdir.mkdir(parents=True, exist_ok=True)
-            g = CameraGroup.load(calib)
-            g.save(calib_json, extra={"report": {"source": str(calib)}})
-            g.to_opencv_yaml(exports[0])
-            g.to_aniposelib_toml(exports[1])
-        stage("calibrate", key, [calib_json, *exports], do_calib, f"loading {calib}")
-    else:
-        board_file = Path(board) if board else None
-        if board_file is None:
-            for cand in (calib_left.parent / "board.json", base / "board.json"):
-                if cand.exists():
-                    board_file = cand
-                    break
-        if board_file is None and exp.calibration.board is not None:
-            cdir.mkdir(parents=True, exist_ok=True)
-            board_file = cdir / "board.json"
-            _write_json(board_file, exp.calibration.board.model_dump(exclude_none=True))
-        if board_file is None:
-            raise InputError(f"no calibration board: give --board FILE or "
-                             f"[calibration.board] in {exp_path}")
-        key = digest("calibrate", __version__, calib_left, calib_right, board_file)
+                cdir.mkdir(parents=True, exist_ok=True)
+                g = CameraGroup.load(calib)
+                g.save(calib_json, extra={"report": {"source": str(calib)}})
+                g.to_opencv_yaml(exports[0])
+                g.to_aniposelib_toml(exports[1])
+            stage("calibrate", key, [calib_json, *exports], do_calib, f"loading {calib}")
+        else:
+            board_file = Path(board) if board else None
+            if board_file is None:
+                for cand in (calib_left.parent / "board.json", base / "board.json"):
+                    if cand.exists():
+                        board_file = cand
+                        break
+            if board_file is None and exp.calibration.board is not None:
+                cdir.mkdir(parents=True, exist_ok=True)
+                board_file = cdir / "board.json"
+                _write_json(board_file, exp.calibration.board.model_dump(exclude_none=True))
+            if board_file is None:
+                raise InputError(f"no calibration board: give --board FILE or "
+                                 f"[calibration.board] in {exp_path}")
+            key = digest("calibrate", __version__, calib_left, calib_right, board_file)
 
-        def do_calib() -> None:
-            from softscope.commands.calibrate import calibrate_files
+            def do_calib() -> None:
+                from softscope.commands.calibrate import calibrate_files
 
-            calibrate_files(calib_left, calib_right, board_file, calib_json,
-                            export_yaml=exports[0], export_toml=exports[1],
-                            progress=wrap("calibrate", "pair"))
-        stage("calibrate", key, [calib_json, *exports], do_calib,
-              f"calibrating from {calib_left} and {calib_right}")
+                calibrate_files(calib_left, calib_right, board_file, calib_json,
+                                export_yaml=exports[0], export_toml=exports[1],
+                                progress=wrap("calibrate", "pair"))
+            stage("calibrate", key, [calib_json, *exports], do_calib,
+                  f"calibrating from {calib_left} and {calib_right}")
 
-    # ---- track
-    tdir = out / "track"
-    traj = tdir / "trajectories.csv"
-    key = digest("track", __version__, exp_path, left, right, calib_json, truncate)
+        # ---- track
+        tdir = out / "track"
+        traj = tdir / "trajectories.csv"
+        # what tracking reads of the experiment file (not its comments, the budget, ...)
+        key = digest("track", __version__, _tracking_view(exp), left, right, calib_json,
+                     truncate)
 
-    def do_track() -> None:
-        from tracking.pipeline import track_files
+        def do_track() -> None:
+            from tracking.pipeline import track_files
 
-        res = track_files(left, right, calib_json, exp_path, truncate=truncate,
-                          progress=wrap("track", "frame"))
-        res.write(tdir)
-        s = res.summary()
-        for m in res.messages:
-            say(f"[track] warning: {m}")
-        say(f"[track] {s['pin_frames_3d']} of {s['pin_frames_total']} pin-frames in 3D, "
-            f"registration residual {s['registration_residual_mm']:.3f} mm")
-    stage("track", key, [traj, tdir / "trajectories.npz", tdir / "tracking_summary.json"],
-          do_track, f"tracking {left.name} and {right.name}")
+            res = track_files(left, right, calib_json, exp_path, truncate=truncate,
+                              progress=wrap("track", "frame"))
+            res.write(tdir)
+            s = res.summary()
+            for m in res.messages:
+                say(f"[track] warning: {m}")
+            say(f"[track] {s['pin_frames_3d']} of {s['pin_frames_total']} pin-frames in 3D, "
+                f"registration residual {s['registration_residual_mm']:.3f} mm")
+        stage("track", key, [traj, tdir / "trajectories.npz", tdir / "tracking_summary.json"],
+              do_track, f"tracking {left.name} and {right.name}")
 
-    # ---- invert
-    idir = out / "invert"
-    inv_json = idir / "result.json"
-    inv_opts = {"budget": budget, "seed": seed, "mesh": list(mesh) if mesh else None,
-                "levels": levels, "batch": inv.batch}
-    key = digest("invert", __version__, exp_path, traj, force or "no-force", inv_opts)
-    prev_invert = dict(man.record("invert"))   # before stage() marks it running
+        # ---- invert
+        idir = out / "invert"
+        inv_json = idir / "result.json"
+        inv_opts = {"budget": budget, "seed": seed, "mesh": list(mesh) if mesh else None,
+                    "levels": levels, "batch": inv.batch}
+        frame = _frame_rule(traj)      # how the tracker fixed the frame (trajectories.npz)
+        # the experiment file as the model reads it: not the files' tables (their contents
+        # are keyed apart), the diagnosis, or the [inversion] options given explicitly here
+        key = digest("invert", __version__, _experiment_part(
+            exp, ("experiment", "video", "calibration", "diagnosis"),
+            {"inversion": (*EXECUTION, *inv_opts)}), traj, frame, force or "no-force",
+            inv_opts)
+        prev_invert = dict(man.record("invert"))   # before stage() marks it running
 
-    def do_invert() -> None:
-        from softscope.commands.invert import JOURNAL, invert
+        def do_invert() -> None:
+            from inversion import JournalError, JournalMismatch
+            from softscope.commands.invert import JOURNAL, invert
 
-        journal = idir / JOURNAL
-        # the journal continues only the run of the same inputs (a killed one); a journal
-        # of other inputs (a new video, budget, ...) is stale and removed
-        resume = (journal.exists() and prev_invert.get("key") == key
-                  and "invert" not in redo_set)
-        if journal.exists() and not resume:
-            shutil.rmtree(idir)  # a stale run of other inputs
-        if resume:
-            say("[invert] resuming from the journal (completed simulations are reused)")
-        b = bar(budget, "invert", "sim")
+            journal = idir / JOURNAL
+            # the journal continues only this stage's run (a killed one, or one whose
+            # result was lost): it records the stage's key and refuses another's. The
+            # journal of a run of other inputs (a new video, budget, ...) is stale: removed.
+            prev = prev_invert.get("key")
+            if journal.exists() and ("invert" in redo_set or (prev is not None
+                                                               and prev != key)):
+                shutil.rmtree(idir)
+            b = bar(budget, "invert", "sim")
 
-        def on_progress(p: Any) -> None:
-            if b is not None:
-                b.n = p.evaluation
-                if p.best_loss is not None:
-                    b.set_postfix({"phase": p.phase, "best_chi2": f"{p.best_loss:.4g}"},
-                                  refresh=False)
-                b.refresh()
-        try:
-            invert(exp_path, traj, idir, force=force, workers=workers, scheduler=scheduler,
-                   resume=resume, budget=budget, batch=inv.batch, seed=seed,
-                   mesh=tuple(mesh) if mesh else None, levels=levels, progress=on_progress)
-        finally:
-            if b is not None:
-                b.close()
-    stage("invert", key, [inv_json], do_invert,
-          f"fitting {', '.join(exp.unknown_names)} (budget {budget})")
+            def on_progress(p: Any) -> None:
+                if b is not None:
+                    b.n = p.evaluation
+                    if p.best_loss is not None:
+                        b.set_postfix({"phase": p.phase, "best_chi2": f"{p.best_loss:.4g}"},
+                                      refresh=False)
+                    b.refresh()
 
-    # ---- diagnose
-    ddir = out / "diagnose"
-    diag_json = ddir / "diagnosis.json"
-    if diagnose:
-        key = digest("diagnose", __version__, exp_path, traj, inv_json, calib_json,
-                     force or "no-force", {"alpha": alpha, "exclude": list(exclude),
-                                           "workers": workers})
+            def fit(resume: bool) -> None:
+                invert(exp_path, traj, idir, force=force, workers=workers, scheduler=scheduler,
+                       resume=resume, budget=budget, batch=inv.batch, seed=seed,
+                       mesh=tuple(mesh) if mesh else None, levels=levels, progress=on_progress,
+                       journal_meta={"run_key": key})
+            try:
+                if not journal.exists():
+                    fit(False)
+                    return
+                say("[invert] resuming from the journal (completed simulations are reused)")
+                try:
+                    fit(True)
+                except JournalMismatch as exc:
+                    say(f"[invert] {journal.relative_to(out)} is the journal of another run "
+                        f"({_MISMATCH.get(exc.field, 'another ' + exc.field)}): removed, "
+                        "starting afresh")
+                    shutil.rmtree(idir)
+                    fit(False)
+                except JournalError as exc:
+                    raise InputError(f"{exc}; 'softscope run ... --redo invert' removes it and "
+                                     "starts the inversion afresh") from None
+            finally:
+                if b is not None:
+                    b.close()
+        stage("invert", key, [inv_json], do_invert,
+              f"fitting {', '.join(exp.unknown_names)} (budget {budget})")
 
-        def do_diagnose() -> None:
-            from softscope.commands.diagnose import diagnose_files
+        # ---- diagnose
+        ddir = out / "diagnose"
+        diag_json = ddir / "diagnosis.json"
+        if diagnose:
+            # (how many workers, which scheduler: not an input)
+            key = digest("diagnose", __version__, _experiment_part(
+                exp, ("experiment", "video", "calibration"), {"inversion": EXECUTION}),
+                traj, frame, inv_json, calib_json, force or "no-force",
+                {"alpha": alpha, "exclude": list(exclude)})
 
-            diagnose_files(exp_path, traj, inv_json, ddir, alpha=alpha, exclude=exclude,
-                           workers=workers, force=force, scheduler=scheduler, calib=calib_json,
-                           progress=lambda s: say(f"[diagnose] {s}"))
-        stage("diagnose", key, [diag_json, ddir / "fit.npz"], do_diagnose,
-              f"testing the fit against noise (false-alarm rate {alpha:g})")
-    else:
-        stages["diagnose"] = {"status": "skipped"}
-        man.set("diagnose", status="skipped")
+            def do_diagnose() -> None:
+                from softscope.commands.diagnose import diagnose_files
 
-    # ---- export: fitted arrays, FE surface per frame, fitted mesh, result.json
-    fdir = out / "fit"
-    res_json = out / "result.json"
-    key = digest("export", __version__, exp_path, traj, inv_json,
-                 diag_json if diagnose else "no-diagnosis")
+                diagnose_files(exp_path, traj, inv_json, ddir, alpha=alpha, exclude=exclude,
+                               workers=workers, force=force, scheduler=scheduler, calib=calib_json,
+                               progress=lambda s: say(f"[diagnose] {s}"))
+            stage("diagnose", key, [diag_json, ddir / "fit.npz"], do_diagnose,
+                  f"testing the fit against noise (false-alarm rate {alpha:g})")
+        else:
+            stages["diagnose"] = {"status": "skipped"}
+            man.set("diagnose", status="skipped")
 
-    def do_export() -> None:
-        fdir.mkdir(parents=True, exist_ok=True)
-        _export(exp, exp_path, traj, inv_json, diag_json if diagnose else None, fdir,
-                mesh=mesh, levels=levels)
-    stage("export", key, [fdir / "fit.npz", fdir / "surface.npz", fdir / "mesh_final.vtu"],
-          do_export, "simulating the fitted model for the outputs")
-    result = _combine(exp, exp_path, out, man, stages, truth=truth,
-                      wall_s=time.time() - t_run)
-    _write_json(res_json, result)
+        # ---- export: fitted arrays, FE surface per frame, fitted mesh, result.json
+        fdir = out / "fit"
+        res_json = out / "result.json"
+        key = digest("export", __version__, _experiment_part(
+            exp, ("experiment", "video", "calibration", "diagnosis"), {"inversion": EXECUTION}),
+            traj, frame, inv_json, diag_json if diagnose else "no-diagnosis")
 
-    # ---- report and rerun recording (read only the run folder). Their keys see the
-    # result without the provenance's wall times, which change with every run.
-    files = {"result": str(res_json)}
-    stable = {k: v for k, v in result.items() if k != "provenance"}
-    stable["inputs"] = (result.get("provenance") or {}).get("input_sha256")
-    if report:
-        html = out / "report.html"
-        key = digest("report", __version__, stable, calib_json, traj, fdir / "fit.npz")
+        def do_export() -> None:
+            fdir.mkdir(parents=True, exist_ok=True)
+            _export(exp, exp_path, traj, inv_json, diag_json if diagnose else None, fdir,
+                    mesh=mesh, levels=levels)
+        stage("export", key, [fdir / "fit.npz", fdir / "surface.npz", fdir / "mesh_final.vtu"],
+              do_export, "simulating the fitted model for the outputs")
+        result = _combine(exp, exp_path, out, man, stages, truth=truth,
+                          wall_s=time.time() - t_run)
+        _write_json(res_json, result)
 
-        def do_report() -> None:
-            from softscope.report import write_report
+        # ---- report and rerun recording (read only the run folder). Their keys see the
+        # result without the provenance's wall times, which change with every run.
+        files = {"result": str(res_json)}
+        stable = {k: v for k, v in result.items() if k != "provenance"}
+        stable["inputs"] = (result.get("provenance") or {}).get("input_sha256")
+        if report:
+            html = out / "report.html"
+            key = digest("report", __version__, stable, calib_json, traj, fdir / "fit.npz")
 
-            write_report(out)
-        stage("report", key, [html], do_report, "writing report.html")
-        files["report"] = str(html)
-    if rerun:
-        rrd = out / "run.rrd"
-        key = digest("rerun", __version__, stable, calib_json, traj, fdir / "fit.npz",
-                     fdir / "surface.npz")
+            def do_report() -> None:
+                from softscope.report import write_report
 
-        def do_rerun() -> None:
-            from softscope.viz.record import save_run
+                write_report(out)
+            stage("report", key, [html], do_report, "writing report.html")
+            files["report"] = str(html)
+        if rerun:
+            rrd = out / "run.rrd"
+            key = digest("rerun", __version__, stable, calib_json, traj, fdir / "fit.npz",
+                         fdir / "surface.npz")
 
-            save_run(out, rrd)
-        stage("rerun", key, [rrd], do_rerun, "logging every stage to run.rrd")
-        files["rerun"] = str(rrd)
-    result = _combine(exp, exp_path, out, man, stages, truth=truth,
-                      wall_s=time.time() - t_run)
-    _write_json(res_json, result)
-    return RunResult(out=out, result=result, stages=stages, files=files)
+            def do_rerun() -> None:
+                from softscope.viz.record import save_run
+
+                save_run(out, rrd)
+            stage("rerun", key, [rrd], do_rerun, "logging every stage to run.rrd")
+            files["rerun"] = str(rrd)
+        result = _combine(exp, exp_path, out, man, stages, truth=truth,
+                          wall_s=time.time() - t_run)
+        _write_json(res_json, result)
+        return RunResult(out=out, result=result, stages=stages, files=files)
+    finally:
+        lock.release()
 
 
 # --------------------------------------------------------------------------- export
@@ -813,6 +1067,13 @@ def load_run(out: str | Path) -> RunResult:
     if not res.exists():
         raise InputError(f"{out}: no result.json (not a softscope run folder, or the run "
                          "stopped before the inversion)")
+    try:
+        result = json.loads(res.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{res}: cannot be read ({type(exc).__name__}: {exc}); the same "
+                         "softscope run command writes it again") from None
+    if not isinstance(result, dict):
+        raise InputError(f"{res}: not a softscope result (expected a table); the same "
+                         "softscope run command writes it again")
     man = _Manifest(out)
-    return RunResult(out=out, result=json.loads(res.read_text()),
-                     stages=man.doc.get("stages", {}))
+    return RunResult(out=out, result=result, stages=man.doc.get("stages", {}))

@@ -115,11 +115,18 @@ def test_a_changed_option_redoes_only_what_depends_on_it(run_dir, tmp_path):
 
 def test_new_tracks_restart_the_inversion_with_a_fresh_journal(run_dir, tmp_path):
     """A changed input of the inversion (new tracks: here the last frame's rows removed
-    from trajectories.csv) makes the old journal stale: it is removed, not resumed."""
+    from trajectories.csv, recorded in run.json as the track stage's own output, as a new
+    tracking would write it) makes the old journal stale: it is removed, not resumed."""
+    import hashlib
+
     out = _copy(run_dir, tmp_path)
     traj = out / "track" / "trajectories.csv"
     lines = traj.read_text().splitlines()
     traj.write_text("\n".join(lines[:-19]) + "\n")     # the last frame not seen
+    man = json.loads((out / "run.json").read_text())
+    man["stages"]["track"]["sha256"]["track/trajectories.csv"] = hashlib.sha256(
+        traj.read_bytes()).hexdigest()
+    (out / "run.json").write_text(json.dumps(man))
     res = _pipeline(out)
     assert not res.stages["invert"]["cached"]
     doc = json.loads((out / "invert" / "result.json").read_text())
