@@ -117,3 +117,25 @@ def test_an_offset_the_set_up_rules_out_is_not_offered_and_the_runner_up_is_repo
     f = d.found[0]
     assert f["runner_up"] in ("actuator_error", "clamp_slip") and f["distinct"]
     assert f["delta_bic"] >= 6
+
+
+def test_a_base_fit_stranded_on_a_bound_with_failed_simulations_is_restarted():
+    from types import SimpleNamespace
+
+    from softscope.commands.diagnose import _restart_if_stranded, stranded
+
+    sp = space(("E_b", "E_a"))
+    obs = data({})
+    fit = {"E_b": 4e5, "E_a": 1e11 * 0.999}                  # E_a/E_b = 250 000
+    doc = {"failed": 9, "parameters": {"E_b": {"status": "not assessed"}}}
+    assert stranded(fit, doc, sp) == ["E_a"]
+    assert stranded(fit, {"failed": 0, "parameters": {}}, sp) == []   # a measured bound
+
+    class Rex:
+        def run(self, jobs):
+            return [SimpleNamespace(key=k, ok=True, value=simulate(p)) for k, p in jobs]
+
+    base, rec = _restart_if_stranded(fit, doc, sp, Rex(), obs, lambda m: None)
+    assert rec["restarted"] and rec["stranded"] == ["E_a"]
+    assert base["E_a"] == pytest.approx(10 ** 8) and base["E_b"] == 4e5
+    assert "restarted it from the range's centre" in rec["note"]

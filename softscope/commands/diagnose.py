@@ -530,6 +530,9 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
                          else workers)
     rex = RoutingExecutor(model, pool)
     try:
+        base_fit, restart = _restart_if_stranded(base_fit, fit_doc, space, rex, obs, say)
+        if restart:
+            notes.append(restart["note"])
         if fm_meshes:
             say("discretisation check: solving the base fit on the refined mesh"
                 f"{'es' if len(fm_meshes) > 1 else ''} "
@@ -635,6 +638,7 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         "correction_rms_after_effects_mm": refreshed,
         "scale": {k: {"before": d.params_before.get(k), "after": d.params_after.get(k)}
                   for k in scale_names}}
+    doc["base_fit_restart"] = restart
     doc["registration_refinement"] = {n: d.params_after.get(n) for n in REGISTRATION}
     doc["fe_solves"] = rex.solves
     doc["inputs"] = {"experiment": str(exp_path), "observed": str(obs_path),
@@ -659,6 +663,62 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     (out / DIAGNOSIS).write_text(json.dumps(_clean(doc), indent=2, default=json_default,
                                             allow_nan=False))
     return doc
+
+
+def stranded(fit: dict[str, float], fit_doc: dict, space, edge: float = 0.01) -> list[str]:
+    """The base fit's parameters that sit on a search bound (within ``edge`` of the range,
+    in search coordinates) when the inversion also had failed simulations or no Jacobian
+    at its optimum: a fit that wandered to the box's edge where the model stops solving
+    (E_a/E_b = 42 750 for a truth near 300), not a measured bound."""
+    params = fit_doc.get("parameters") or {}
+    failed = int(fit_doc.get("failed") or 0)
+    unassessed = any(isinstance(v, dict) and v.get("status") == "not assessed"
+                     for v in params.values())
+    if not (failed or unassessed):
+        return []
+    out = []
+    for n in space.names:
+        lo, hi = space[n].bounds
+        z = space[n].to_search(fit[n])
+        if min(z - lo, hi - z) <= edge * (hi - lo):
+            out.append(n)
+    return out
+
+
+def _restart_if_stranded(fit, fit_doc, space, rex, obs, say):
+    """A stranded base fit (:func:`stranded`) is not diagnosed from where it stopped: the
+    stranded parameters are restarted at their range's centre (log centre for moduli),
+    and the better of the two points (chi2) is the base the diagnosis polishes. Returns
+    (base, None) or (base, record of the restart)."""
+    at = stranded(fit, fit_doc, space)
+    if not at:
+        return fit, None
+    alt = dict(fit)
+    for n in at:
+        lo, hi = space[n].bounds
+        alt[n] = float(space[n].from_search(0.5 * (lo + hi)))
+    say(f"the base fit sits on the search bound of {', '.join(at)} with failed simulations "
+        "or no Jacobian: trying a restart from the range's centre")
+    out = {o.key: o for o in rex.run([(0, fit), (1, alt)])}
+
+    def chi2(o):
+        if not o.ok:
+            return np.inf
+        r = obs.residuals(o.value)
+        return float(r @ r) if np.all(np.isfinite(r)) else np.inf
+
+    c0, c1 = chi2(out[0]), chi2(out[1])
+    use = alt if c1 < c0 else fit
+    rec = {"stranded": at, "from": {n: fit[n] for n in at}, "to": {n: alt[n] for n in at},
+           "chi2_from": c0 if np.isfinite(c0) else None,
+           "chi2_to": c1 if np.isfinite(c1) else None, "restarted": use is alt}
+    rec["note"] = (f"the inversion's base fit sat on the search bound of {', '.join(at)} "
+                   "with failed simulations or no Jacobian at its optimum; "
+                   + ("the diagnosis restarted it from the range's centre (chi2 "
+                      f"{c0:.4g} -> {c1:.4g})" if use is alt else
+                      "a restart from the range's centre fitted worse, so the diagnosis "
+                      "kept it: treat its answer with care"))
+    return use, rec
 
 
 def _clean(x: Any) -> Any:
