@@ -548,8 +548,11 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
                 say(f"note: {notes[-1]}")
             timing["refined_mesh"] = time.perf_counter() - t1
         model.corrections = dict(correction or {})
-        extra = [Real(n, -0.01, 0.01, unit="rad") for n in REGISTRATION[:3]] + \
-            [Real(n, -0.5, 0.5, unit="mm") for n in REGISTRATION[3:]]
+        # the frame's uncertainty profiled: up to 2.9 deg and 2 mm (a roll of 1.3-1.7 deg
+        # about a collinear pin row was measured on recordings made elsewhere: bounds of
+        # 0.57 deg left it to read as physics, "pins 3-16 during hold, along y")
+        extra = [Real(n, -0.05, 0.05, unit="rad") for n in REGISTRATION[:3]] + \
+            [Real(n, -2.0, 2.0, unit="mm") for n in REGISTRATION[3:]]
         fit0 = dict(base_fit) | {n: 0.0 for n in REGISTRATION}
         model_sigma = None
         if correction:
