@@ -53,3 +53,43 @@ def test_gravity_at_the_declared_density_fixes_the_moduli(run):
         # the refitted model's own sigma, not the base fit's factor or interval
         assert p[k]["sigma"] is not None and "factor" not in p[k] and "interval" not in p[k]
     assert p["density"]["value"] == 1030.0 and "declared" in p["density"]["status"]
+
+
+def test_a_frame_rolled_by_one_and_a_half_degrees_is_not_read_as_physics(run, tmp_path):
+    """The tracked record rolled 1.5 deg about the pin row (as the frame of a recording
+    made elsewhere came out): the diagnosis profiles the frame, names gravity alone and
+    finds the moduli as before."""
+    import csv
+    import shutil
+
+    import numpy as np
+
+    from softscope.commands.diagnose import diagnose_files
+
+    track = run / "run" / "track"
+    rows = list(csv.DictReader(open(track / "trajectories.csv", newline="")))
+    xyz = np.array([[float(r[k]) for k in ("x_mm", "y_mm", "z_mm")] for r in rows])
+    y0, z0 = np.median(xyz[:, 1]), np.median(xyz[:, 2])
+    a = np.radians(1.5)
+    dy, dz = xyz[:, 1] - y0, xyz[:, 2] - z0
+    xyz[:, 1], xyz[:, 2] = y0 + np.cos(a) * dy - np.sin(a) * dz, z0 + np.sin(a) * dy + \
+        np.cos(a) * dz
+    out = tmp_path / "trajectories.csv"
+    with open(out, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        for r, p in zip(rows, xyz):
+            w.writerow({**r, "x_mm": f"{p[0]:.4f}", "y_mm": f"{p[1]:.4f}",
+                        "z_mm": f"{p[2]:.4f}"})
+    shutil.copy(track / "trajectories.npz", tmp_path / "trajectories.npz")
+    from inversion.diagnose import library
+
+    exclude = [c.name for c in library() if c.name not in CANDIDATES]
+    doc = diagnose_files(run / "data" / "experiment.toml", out,
+                         run / "run" / "invert" / "result.json", tmp_path / "diag",
+                         workers=1, exclude=exclude)
+    assert [f["effect"] for f in doc["found"]] == ["gravity"], doc["message"]
+    assert doc["verdict"] == "explained", doc["message"]
+    assert abs(doc["registration_refinement"]["reg_rx"] - a) < 0.3 * a
+    truth = json.loads((run / "data" / "truth.json").read_text())["params"]
+    assert abs(doc["moduli"]["after"]["E_b"] / truth["E_b"] - 1) < 0.03
