@@ -28,6 +28,8 @@ lift_scale         -       the real lift is lift_scale * reported + offset    1
 lift_offset        mm                                                         0
 time_offset        s       the recording runs this late against the model     0
 membrane_dz        mm      the inclusion sits this far above its nominal z    0
+inclusion_as_layer -       >= 0.5: a membrane inclusion is meshed as a layer  0
+                           of cells keeping its own bending (a model switch)
 =================  ======  =================================================  ==========
 
 Predictions: ``{"pins": (T, P, 3) positions in the specimen frame, mm, "force": (T,) N}``
@@ -51,7 +53,7 @@ PARAMETERS = {
     "E_b": "Pa", "E_a": "Pa", "C_x": "mm", "W_x": "mm", "C_z": "mm", "W_z": "mm",
     "density": "kg/m^3", "clamp_compliance": "mm/N", "visco_g": "", "visco_tau": "s",
     "nu": "", "lift_scale": "", "lift_offset": "mm", "time_offset": "s",
-    "membrane_dz": "mm", "clamp_slip": "mm",
+    "membrane_dz": "mm", "clamp_slip": "mm", "inclusion_as_layer": "",
 }
 ALIASES = {"C": "C_x", "W": "W_x"}
 
@@ -342,7 +344,7 @@ class ForwardModel:
         """The full parameter set: problem defaults, overridden by ``params``."""
         full = {"density": 0.0, "clamp_compliance": 0.0, "visco_g": 0.0, "visco_tau": 1.0,
                 "nu": 0.5, "lift_scale": 1.0, "lift_offset": 0.0, "time_offset": 0.0,
-                "membrane_dz": 0.0, "clamp_slip": 0.0}
+                "membrane_dz": 0.0, "clamp_slip": 0.0, "inclusion_as_layer": 0.0}
         full.update(self.problem.defaults)
         for k, v in (params or {}).items():
             v = float(v)
@@ -355,9 +357,20 @@ class ForwardModel:
             raise InputError("moduli must be > 0 Pa")
         return full
 
+    def inclusion_kind(self, params: Mapping[str, float] | None = None) -> str | None:
+        """The inclusion's model for these parameters: the problem's, or ``"layer"`` for a
+        membrane when ``inclusion_as_layer`` >= 0.5 (the diagnosis's model-form
+        candidate: the stiff layer keeps its own bending)."""
+        p = self.problem
+        if p.inclusion == "membrane" and \
+                float(self.parameters(params).get("inclusion_as_layer", 0.0)) >= 0.5:
+            return "layer"
+        return p.inclusion
+
     def _mesh_key(self, params: Mapping[str, float] | None) -> tuple[float, ...]:
         p = self.problem
-        layer = self._layer_faces(params) if p.inclusion == "layer" else ()
+        kind = self.inclusion_kind(params)
+        layer = self._layer_faces(params) if kind == "layer" else ()
         if not (p.follow_inclusion or (p.grading > 0 and p.inclusion is not None)):
             return () if not layer else (None, None) + layer
         full = self.parameters(params)
@@ -401,7 +414,7 @@ class ForwardModel:
             if ends:
                 xs = _follow(xs, ends, xb)
             zs = _planes(nz, p.thickness, p.z_breaks)
-            if p.inclusion == "layer":
+            if len(key) == 4:  # a layer's faces
                 zs = _layer_planes(zs, key[2], key[3], p.layer_cells, p.thickness)
             while len(meshes) >= 3:
                 meshes.pop(next(iter(meshes)))
@@ -464,10 +477,11 @@ class ForwardModel:
             cz = params.get("C_z")
             if cz is not None:
                 cz = cz + params["membrane_dz"]
-        if p.inclusion == "layer" and cz is None:
+        kind = self.inclusion_kind(params)
+        if kind == "layer" and cz is None:
             raise InputError("a layer needs C_z and W_z (its mid-height and half-thickness, "
                              "mm)")
-        if p.inclusion == "membrane":
+        if kind == "membrane":
             if cz is None or params.get("W_z") is None:
                 raise InputError("a membrane needs C_z and W_z (its mid-height and "
                                  "half-thickness, mm)")

@@ -77,6 +77,10 @@ class Candidate:
     #: is a search along that flat direction, not a local step from wherever the base fit
     #: sits on it
     breaks_scale: bool = False
+    #: a model-form candidate: its one parameter is a switch (the null, or ``upper`` for
+    #: the other model), not a magnitude; its refit holds it at ``upper`` and refits the
+    #: base parameters there
+    switch: bool = False
 
     @property
     def dim(self) -> int:
@@ -107,6 +111,11 @@ LIBRARY: tuple[Candidate, ...] = (
               "cameras: the triangulated pins mix two instants)", requires="calibration"),
     Candidate("membrane_offset", (EffectParameter("membrane_dz", 0.0, 0.0, 2.0, 0.05, "mm"),),
               "the stiff membrane sits above the bottom face (material flowed under it)", True),
+    Candidate("inclusion_bending", (EffectParameter("inclusion_as_layer", 0.0, 0.0, 1.0, 1.0,
+                                                    ""),),
+              "the stiff layer is thick enough to bend on its own: it is a layer of finite "
+              "thickness (modelled as cells of its own), not a membrane", True,
+              requires="membrane", switch=True),
     Candidate("pin_offset", (EffectParameter("pin_height", 0.0, -3.0, 3.0, 0.05, "mm"),),
               "the tracked pin centres sit above the surface along its normal (pin heads "
               "on stems, thick markers)"),
@@ -300,6 +309,9 @@ class Diagnosis:
             vals = []
             for k, v in f["values"].items():
                 sg = f["sigma"].get(k)
+                if (f.get("status") or {}).get(k) == "model switched":
+                    vals.append(f"{k} (model switched)")
+                    continue
                 if k in (f.get("declared_used") or {}):
                     vals.append(f"{k} = {v:.4g} (declared, used: the data fix only its ratio "
                                 "to the moduli)")
@@ -627,6 +639,26 @@ def _valley_refit(ev: _Evaluator, space: Space, names: Sequence[str],
     return {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new, "names": ref_names,
             "scan": scan_doc, "declared": given, "value": float(value),
             "scale_log10": float(b[0])}
+
+
+def _switch_refit(ev: _Evaluator, space: Space, names: Sequence[str],
+                  cands: Sequence[Candidate], c: Candidate, current: Mapping[str, float],
+                  scale: np.ndarray, max_iter: int, say, cheap: Sequence[str]):
+    """A model-form candidate: its switch on (``upper``), the base parameters refitted by
+    Gauss-Newton from where they are (their Jacobian recomputed under the other model)."""
+    q = c.parameters[0]
+    start = {**current, q.name: float(q.upper)}
+    r0 = ev.batch([start])[0]
+    if r0 is None:
+        say(f"  {c.name}: the other model's simulation failed ({ev.last_error})")
+        return {"params": None, "chi2": np.inf}
+    rs = r0 * scale
+    co = _Coords(space, list(names), cands)
+    Js = np.zeros((rs.size, len(names)))
+    _fd_columns(ev, co, start, rs, Js, scale, list(range(len(names))))
+    params, r_new, J_new, chi2_new, _ = _gauss_newton(ev, co, start, rs, Js, scale, max_iter,
+                                                      None, say, cheap)
+    return {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new, "names": list(names)}
 
 
 def fit_statistics(J: np.ndarray, space: Space, names: Sequence[str],
@@ -965,6 +997,27 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         for i_row, row in enumerate(order):
             c = row["_c"]
             rank_row = ranking[[x["effect"] for x in ranking].index(c.name)]
+            if c.switch and row["score"] > 0 and row["unconfounded"] >= 0.05 \
+                    and row["score"] >= 0.05 * excess:
+                say(f"refitting with {c.name} (the other model)")
+                v = _switch_refit(ev, space, current_names, cands, c, current, scale,
+                                  max_iter, say, cheap)
+                if v["params"] is None:
+                    rank_row.update(refit_delta_chi2=None, refit_accepted=False)
+                    continue
+                d_chi2 = chi2_cur - v["chi2"]
+                crit = stats.chi2.ppf(1 - alpha / max(K, 1), c.dim)
+                row_ok = (d_chi2 > crit and d_chi2 - c.dim * np.log(r_cur.size) > 0
+                          and d_chi2 >= 0.5 * excess)
+                rank_row.update(refit_delta_chi2=float(d_chi2), refit_accepted=bool(row_ok))
+                refits.append({"effect": c.name, "chi2": float(v["chi2"]), "dim": c.dim,
+                               "accepted": bool(row_ok)})
+                if row_ok and (best is None or v["chi2"] < best[1]["chi2"]):
+                    best = (c, _refit_entry(c, v["params"], v["r"], v["J"], v["chi2"],
+                                            v["names"], space, cands, declared, None), d_chi2)
+                continue
+            if c.switch:
+                continue
             if valley(row):
                 # its local score was taken at an arbitrary point of the valley: refit it
                 # along the valley, whatever the score says
@@ -1134,7 +1187,9 @@ def _refit_entry(c: Candidate, params: Mapping[str, float], r: np.ndarray, J: np
     values = {q.name: float(params[q.name]) for q in c.parameters}
     sigma = {q.name: st["sigma"].get(q.name) for q in c.parameters}
     extra: dict[str, Any] = {"units": {q.name: q.unit for q in c.parameters}}
-    if used is not None:
+    if c.switch:
+        extra["status"] = {q.name: "model switched" for q in c.parameters}
+    elif used is not None:
         extra["declared_used"] = {q.name: float(used) for q in c.parameters}
         extra["status"] = {q.name: "declared (used: the data fix only its ratio to the "
                                    "moduli)" for q in c.parameters}

@@ -448,6 +448,9 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
         cands = [c for c in cands if c.requires != "calibration"]
         if drop:
             notes.append(f"{', '.join(drop)} skipped: it needs the cameras (--calib)")
+    if exp.membrane is None or exp.inclusion()[0] != "membrane":
+        # the model-form candidate switches a membrane to a layer: nothing to switch
+        cands = [c for c in cands if c.requires != "membrane"]
     model_doc = fit_doc.get("model", {}) if isinstance(fit_doc.get("model"), dict) else {}
     mesh = tuple(model_doc.get("mesh") or ()) or None
     levels = int(model_doc.get("levels") or 32)
