@@ -7,10 +7,12 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 pytest.importorskip("data_synth.dataset")
 
@@ -162,3 +164,58 @@ def test_a_pin_lost_for_good_is_named_with_file_and_frame(dataset, tmp_path, cap
     lost = [r for r in rows if r["pin"] == "pin4" and int(r["frame"]) >= start]
     assert lost and all(r["x_mm"] == "" and "missed" in r["quality"] for r in lost)
     assert any("lost" in r["quality"] for r in lost)
+
+
+def test_a_video_shorter_than_the_load_history_needs_truncate(dataset, tmp_path, capsys):
+    """The load history names 3 frames more than the videos hold: refused, naming how many
+    are missing; with --truncate the videos' frames are tracked and the others reported."""
+    ds, truth = dataset
+    doc = tomllib.loads((ds / "experiment.toml").read_text())
+    t, z = doc["load"]["times_s"], doc["load"]["lift_mm"]
+    dt = t[1] - t[0]
+    doc["load"].update(times_s=t + [t[-1] + k * dt for k in (1, 2, 3)],
+                       lift_mm=z + [0.0, 0.0, 0.0], shape="")
+    doc["video"]["n_frames"] = len(t) + 3
+    exp = tmp_path / "longer_history.toml"
+    exp.write_text(tomli_w.dumps(doc))
+    rc = _track(ds, tmp_path / "o1", "left.avi", "right.avi", exp=exp)
+    err = capsys.readouterr().err
+    assert rc == 2 and "3 frames missing" in err and "--truncate" in err, err
+    assert f"has {len(t) + 3}" in err and "Traceback" not in err
+    rc = main(["track", "--experiment", str(exp), "--calib", str(ds / "calib.json"),
+               "--left", str(ds / "left.avi"), "--right", str(ds / "right.avi"), "--out",
+               str(tmp_path / "o2"), "--truncate"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "warning:" in err and "last 3 frames are missing" in err, err
+    _, rows = _read(tmp_path / "o2")
+    assert len(rows) == len(t) * len(truth["pins_mm"][0])
+
+
+@pytest.mark.parametrize("unit, factor", [("cm", 10.0), ("m", 1000.0)])
+def test_a_calibration_in_another_unit_is_refused_after_matching(dataset, tmp_path, capsys,
+                                                                 unit, factor):
+    """A calibration whose translations are in cm (or m) fits the videos to the pixel but
+    puts the pins 10 (1000) times closer than the experiment's mm: exit 2 naming the file,
+    pins.material_mm and the baseline in mm, not exit 1 with a 'wrong calibration file'
+    guess. In cm the factor is common to every spacing and the unit is named; in m the
+    triangulation at a 0.1 mm baseline is too coarse for one factor (measured: spacings
+    0.004 to 0.036 times the material's), and the baseline says it."""
+    ds, _ = dataset
+    cams = json.loads((ds / "calib.json").read_text())
+    for c in cams.values():
+        c["t"] = [v / factor for v in c["t"]]
+    calib = tmp_path / f"calib_{unit}.json"
+    calib.write_text(json.dumps(cams))
+    rc = main(["track", "--experiment", str(ds / "experiment.toml"), "--calib", str(calib),
+               "--left", str(ds / "left.avi"), "--right", str(ds / "right.avi"), "--out",
+               str(tmp_path / "o"), "-q"])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert f"calib_{unit}.json" in err and "pins.material_mm" in err, err
+    b = np.linalg.norm(np.subtract(*[-np.array(c["R"]).T @ c["t"] for c in cams.values()]))
+    want = f"baseline is {b:.1f} mm" if b >= 1 else f"baseline is {b:.2g} mm"
+    assert want in err, (want, err)
+    if unit == "cm":
+        assert "in cm, not mm" in err and "a factor 10" in err, err
