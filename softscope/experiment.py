@@ -34,7 +34,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator,
+                      model_validator)
 
 from softscope.errors import InputError
 
@@ -53,7 +54,11 @@ NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    """Unknown keys are refused and types are strict: a number must be a number (``"100"``
+    is refused), a boolean a boolean (``budget = true`` is refused); a TOML integer is
+    accepted where a float is expected."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class ExperimentInfo(_Strict):
@@ -103,8 +108,9 @@ class Pins(_Strict):
     #: height of the tracked point above the surface along its outward normal, mm: the
     #: centre of a pin's head (0 for dots, decals and paint)
     height_mm: NonNegFloat = 0.0
-    material_mm: Annotated[list[tuple[FiniteFloat, FiniteFloat, FiniteFloat]],
-                           Field(min_length=1)]
+    # (TOML gives lists: the triple is read from one, its numbers stay strict)
+    material_mm: Annotated[list[Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat],
+                                          Strict(False)]], Field(min_length=1)]
     names: list[str] | None = None
 
     @model_validator(mode="before")
@@ -259,6 +265,10 @@ class Calibration(_Strict):
     right_dir: str | None = None
     n_views: Annotated[int, Field(ge=0)] | None = None
     board: Board | None = None
+    #: the rig's baseline (distance between the two cameras' optical centres) as measured,
+    #: mm: when given, a calibration whose baseline differs from it by more than 20 % is
+    #: refused (a calibration in another unit: cm, m, inches)
+    baseline_mm: PositiveFloat | None = None
 
 
 class ObservationFiles(_Strict):
@@ -468,6 +478,7 @@ class Experiment(_Strict):
         if self.membrane is not None and abs(self.membrane.width_mm - W) > 1e-9:
             raise ValueError(f"membrane.width_mm ({self.membrane.width_mm}) must equal "
                              f"specimen.width_mm ({W}): only full-width membranes are modelled")
+        self._inclusion_inside(L, H)
         names = [u.canonical for u in self.unknowns]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -503,6 +514,33 @@ class Experiment(_Strict):
             except InputError as exc:
                 raise ValueError(f"constraints: {exc}") from None
         return self
+
+    def _inclusion_inside(self, L: float, H: float) -> None:
+        """The ``[membrane]`` or ``[stiff_box]`` lies within the specimen along x (a part
+        outside would silently not be modelled) and a membrane is thinner than the
+        specimen; ValueError naming the field otherwise."""
+        tol = 1e-9 * max(L, 1.0)
+        m = self.membrane
+        if m is not None:
+            lo, hi = m.center_x_mm - m.length_mm / 2, m.center_x_mm + m.length_mm / 2
+            if m.length_mm > L + tol:
+                raise ValueError(f"membrane.length_mm = {m.length_mm:g} is longer than the "
+                                 f"specimen (specimen.length_mm = {L:g})")
+            if lo < -tol or hi > L + tol:
+                raise ValueError(f"membrane.center_x_mm = {m.center_x_mm:g} with length_mm = "
+                                 f"{m.length_mm:g} spans x in [{lo:g}, {hi:g}] mm, outside the "
+                                 f"specimen [0, {L:g}] mm")
+            if not m.thickness_mm < H:
+                raise ValueError(f"membrane.thickness_mm = {m.thickness_mm:g} must be less "
+                                 f"than the specimen's thickness (specimen.thickness_mm = "
+                                 f"{H:g}): the membrane is a thin layer on its bottom face")
+        b = self.stiff_box
+        if b is not None:
+            for name, v in (("x_min_mm", b.x_min_mm), ("x_max_mm", b.x_max_mm)):
+                if v < -tol or v > L + tol:
+                    raise ValueError(f"stiff_box.{name} = {v:g} is outside the specimen "
+                                     f"[0, {L:g}] mm (specimen.length_mm): the stiff box must "
+                                     "lie within it")
 
     def force_path(self, experiment_path: str | Path | None = None) -> Path | None:
         """The load cell's CSV of ``[observations]`` (relative to the experiment file's
@@ -735,7 +773,7 @@ def load_experiment(path: str | Path) -> Experiment:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")     # (an editor's byte-order mark)
     except FileNotFoundError:
         raise InputError(f"{path}: experiment file not found") from None
     except IsADirectoryError:
@@ -765,7 +803,7 @@ def _load_from_csv(load: dict[str, Any], exp_path: Path) -> dict[str, Any]:
         raise InputError(f"{exp_path}: load: give either csv or times_s/lift_mm, not both")
     f = (exp_path.parent / name) if not Path(name).is_absolute() else Path(name)
     try:
-        with open(f, newline="", encoding="utf-8") as fh:
+        with open(f, newline="", encoding="utf-8-sig") as fh:   # (a spreadsheet's BOM)
             rows = list(csv.DictReader(fh))
     except FileNotFoundError:
         raise InputError(f"{exp_path}: load.csv: {f} not found") from None
