@@ -226,15 +226,22 @@ class LinearConstraint:
             return text
         if not isinstance(text, str) or not text.strip():
             raise InputError(f"constraint {text!r}: must be a text such as 'C - W >= 0'")
-        where = f"constraint {text!r}"
+        shown = text if len(text) <= 80 else f"{text[:60]}...{text[-12:]}"
+        where = f"constraint {shown!r}"
+        deep = InputError(f"{where}: nested too deeply to be read (a linear inequality needs "
+                          "no more than a few terms; write it out, e.g. '2 * C - W >= 0')")
         try:
             tree = ast.parse(text.strip(), mode="eval").body
         except SyntaxError:
             raise InputError(f"{where}: not a linear inequality such as 'C - W >= 0' "
                              "(syntax error)") from None
+        except (RecursionError, MemoryError):
+            raise deep from None
         if not isinstance(tree, ast.Compare):
             raise InputError(f"{where}: needs a comparison >=, >, <= or < (e.g. 'C - W >= 0')")
         sides = [tree.left] + list(tree.comparators)
+        if max(_depth(e) for e in sides) > _MAX_DEPTH:
+            raise deep
         lin = [_linear(e, names, where) for e in sides]
         out = []
         for k, op in enumerate(tree.ops):
@@ -260,6 +267,20 @@ class LinearConstraint:
     def to_dict(self) -> dict:
         return {"text": self.text, "coef": dict(self.coef), "const": self.const,
                 "strict": self.strict}
+
+
+#: deepest expression tree a constraint may have (the parser recurses along it)
+_MAX_DEPTH = 200
+
+
+def _depth(node: ast.AST) -> int:
+    """Depth of an expression tree (iterative: any depth is measured without recursion)."""
+    deepest, stack = 0, [(node, 1)]
+    while stack:
+        n, d = stack.pop()
+        deepest = max(deepest, d)
+        stack.extend((c, d + 1) for c in ast.iter_child_nodes(n))
+    return deepest
 
 
 def _linear(node: ast.AST, names: Sequence[str], where: str) -> tuple[dict[str, float], float]:
@@ -541,5 +562,5 @@ def _identifiers(text: str) -> set[str]:
     try:
         return {n.id for n in ast.walk(ast.parse(text.strip(), mode="eval"))
                 if isinstance(n, ast.Name)}
-    except SyntaxError:
+    except (SyntaxError, RecursionError, MemoryError):
         return set()
