@@ -85,22 +85,45 @@ class Camera:
     name: str = "cam"
 
     def __post_init__(self) -> None:
+        who = f"camera {self.name!r}"
         K = np.asarray(self.K, float)
-        if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise InputError(f"camera {self.name!r}: K must be a (3, 3) matrix with positive "
-                             f"focal lengths, got {K.tolist()}")
+        if K.shape != (3, 3):
+            raise InputError(f"{who}: K must be a (3, 3) matrix, got shape {K.shape}")
+        if not np.all(np.isfinite(K)):
+            raise InputError(f"{who}: K has entries that are not finite numbers (NaN or "
+                             f"inf): {K.tolist()}")
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise InputError(f"{who}: K must be a (3, 3) matrix with positive focal lengths, "
+                             f"got {K.tolist()}")
+        # the projection reads fx, s, cx, fy, cy only: any other entry would be ignored
+        for (i, j), want, tol in (((1, 0), 0.0, 1e-6 * max(K[0, 0], K[1, 1])),
+                                  ((2, 0), 0.0, 1e-9), ((2, 1), 0.0, 1e-9),
+                                  ((2, 2), 1.0, 1e-9)):
+            if abs(K[i, j] - want) > tol:
+                raise InputError(f"{who}: K[{i}][{j}] = {K[i, j]:g} but must be {want:g}: K is "
+                                 "[[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels")
         dist = np.asarray(self.dist, float).ravel()
         if dist.size not in (4, 5, 8):
-            raise InputError(f"camera {self.name!r}: dist must have 4, 5 or 8 entries "
+            raise InputError(f"{who}: dist must have 4, 5 or 8 entries "
                              f"(k1 k2 p1 p2 [k3 [k4 k5 k6]]), got {dist.size}")
+        if not np.all(np.isfinite(dist)):
+            raise InputError(f"{who}: dist has entries that are not finite numbers (NaN or "
+                             f"inf): {dist.tolist()}")
         dist = np.pad(dist, (0, 8 - dist.size)) if dist.size < 8 else dist
         R = np.asarray(self.R, float)
-        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
-            raise InputError(f"camera {self.name!r}: R must be a (3, 3) rotation matrix")
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) \
+                or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+            raise InputError(f"{who}: R must be a (3, 3) rotation matrix")
+        if np.linalg.det(R) < 0:
+            raise InputError(f"{who}: R is a reflection (determinant -1), not a rotation: a "
+                             "mirrored axis or a sign error in the calibration")
         t = np.asarray(self.t, float).reshape(3)
+        if not np.all(np.isfinite(t)):
+            raise InputError(f"{who}: t has entries that are not finite numbers (NaN or "
+                             f"inf): {t.tolist()}")
         w, h = (int(v) for v in self.size)
         if w <= 0 or h <= 0:
-            raise InputError(f"camera {self.name!r}: size must be positive, got {self.size}")
+            raise InputError(f"{who}: size must be positive, got {self.size}")
         for k, v in dict(K=K, dist=dist, R=R, t=t).items():
             v.setflags(write=False)
             object.__setattr__(self, k, v)

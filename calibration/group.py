@@ -32,7 +32,11 @@ import numpy as np
 from calibration.camera import Camera, rodrigues, rotation_to_rvec
 from softscope.errors import InputError
 
-__all__ = ["CameraGroup"]
+__all__ = ["CameraGroup", "check_scale", "PLAUSIBLE_BASELINE_MM"]
+
+#: stereo baselines (mm) a bench rig filming a specimen plausibly has: one far outside
+#: suggests a calibration in another unit (cm, m), though it is no proof on its own
+PLAUSIBLE_BASELINE_MM = (20.0, 5000.0)
 
 
 @dataclass(frozen=True)
@@ -203,16 +207,34 @@ class CameraGroup:
 
     @classmethod
     def load(cls, path: str | Path) -> "CameraGroup":
-        """Read softscope JSON, or (by extension) OpenCV YAML/XML or aniposelib TOML."""
+        """Read softscope JSON, or (by extension) OpenCV YAML/XML or aniposelib TOML.
+
+        Every camera is validated (:class:`Camera`), and no two cameras may share an
+        optical centre (a zero baseline cannot triangulate): InputError naming the file."""
         path = Path(path)
         suffix = path.suffix.lower()
         if suffix in (".yml", ".yaml", ".xml"):
-            return cls.from_opencv_yaml(path)
-        if suffix == ".toml":
-            return cls.from_aniposelib_toml(path)
-        from calibration.boards import read_json
+            group = cls.from_opencv_yaml(path)
+        elif suffix == ".toml":
+            group = cls.from_aniposelib_toml(path)
+        else:
+            from calibration.boards import read_json
 
-        return cls.from_dict(read_json(path), where=str(path))
+            group = cls.from_dict(read_json(path), where=str(path))
+        group.check_viewpoints(str(path))
+        return group
+
+    def check_viewpoints(self, where: str = "cameras") -> None:
+        """InputError naming ``where`` if two cameras have the same optical centre."""
+        cams = self.cameras
+        for i in range(len(cams)):
+            for j in range(i + 1, len(cams)):
+                d = float(np.linalg.norm(cams[j].center - cams[i].center))
+                if not d > 1e-6:
+                    raise InputError(
+                        f"{where}: cameras {cams[i].name!r} and {cams[j].name!r} have the same "
+                        f"optical centre (baseline {d:.3g} mm): a stereo pair needs two "
+                        "viewpoints (one camera's pose copied twice, or intrinsics only?)")
 
     # ------------------------------------------------------------------ OpenCV YAML
     def to_opencv_yaml(self, path: str | Path, rectify: bool = True) -> Path:
@@ -355,6 +377,8 @@ class CameraGroup:
                 miss.append("distortions")
             if miss:
                 raise InputError(f"{path}: [{k}] lacks {', '.join(miss)}")
+            if t.get("fisheye"):
+                raise InputError(f"{path}: [{k}]: {FISHEYE}")
             try:
                 cams.append(Camera(
                     K=np.asarray(t["matrix"], float),
@@ -366,6 +390,65 @@ class CameraGroup:
                 raise InputError(f"{path}: [{k}]: {exc}") from None
         meta = d.get("metadata", {})
         return cls(tuple(cams), tuple(meta.items()) if isinstance(meta, dict) else ())
+
+
+#: why a camera with aniposelib's ``fisheye = true`` is refused
+FISHEYE = ("fisheye = true: the fisheye lens model (OpenCV's cv2.fisheye, distortion k1 k2 "
+           "k3 k4) is not supported, and its coefficients read as the pinhole model's "
+           "k1 k2 p1 p2 would be wrong; calibrate with softscope calibrate, or with "
+           "aniposelib's pinhole model (fisheye = false)")
+
+#: lengths in mm of the units a calibration may have been made in by mistake
+_UNITS = (("cm", 10.0), ("inches", 25.4), ("feet", 304.8), ("m", 1000.0))
+
+
+def _mm(v: float) -> str:
+    return f"{v:.1f}" if abs(v) >= 1 else f"{v:.2g}"
+
+
+def check_scale(group: "CameraGroup", where: str, stated_baseline_mm: float | None = None,
+                stated_where: str = "calibration.baseline_mm") -> str | None:
+    """Check a stereo calibration's length unit (mm) from its baseline.
+
+    Parameters
+    ----------
+    group : the calibration (its first two cameras are the stereo pair).
+    where : the calibration file, for the messages.
+    stated_baseline_mm : the rig's baseline as the experiment states it (measured), or None.
+    stated_where : where that value comes from (the experiment file and field).
+
+    Returns
+    -------
+    str or None
+        Without a stated baseline, a warning when the baseline is outside
+        :data:`PLAUSIBLE_BASELINE_MM` (no proof on its own), else None.
+
+    Raises
+    ------
+    InputError
+        The calibration's baseline differs from the stated one by more than 20 %: the
+        message names the likely unit (cm, inches, feet, m) when the ratio is one.
+    """
+    if len(group.cameras) < 2:
+        return None
+    b = group.baseline_mm
+    if stated_baseline_mm is not None:
+        r = float(stated_baseline_mm) / b if b > 0 else float("inf")
+        if 1 / 1.2 <= r <= 1.2:
+            return None
+        unit = next((f": the calibration looks like it is in {u}, not mm (a factor {f:g}; "
+                     "convert it)" for u, f in _UNITS if abs(np.log(r / f)) < np.log(1.2)),
+                    f" (a factor {r:.3g})")
+        raise InputError(f"{where}: the calibration's baseline is {_mm(b)} mm but "
+                         f"{stated_where} states {stated_baseline_mm:g} mm{unit}; softscope "
+                         "reads calibrations in mm")
+    lo, hi = PLAUSIBLE_BASELINE_MM
+    if lo <= b <= hi:
+        return None
+    return (f"{where}: the calibration's baseline {_mm(b)} mm is outside a bench rig's "
+            f"{lo:g} to {hi:g} mm: if the file is not in mm (cm, m), convert it, since "
+            "softscope reads calibrations in mm (state the rig's measured baseline as "
+            "[calibration] baseline_mm in the experiment file to have it checked)")
 
 
 # ---------------------------------------------------------------------- helpers
