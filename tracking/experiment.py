@@ -44,6 +44,10 @@ class ExperimentInfo:
     width_mm : specimen width along y (None if unknown); tells which side the pins are on.
     fps : frame rate from the experiment file, or None.
     source : the file it came from (for messages).
+    n_frames : frames of the experiment's load history (``load.times_s``), or None: the
+        videos must have as many (see :func:`tracking.pipeline.track_files`).
+    baseline_mm : the stereo rig's baseline as the experiment states it
+        (``[calibration] baseline_mm``), or None: the calibration must agree with it.
     """
 
     pins_X: np.ndarray
@@ -54,6 +58,8 @@ class ExperimentInfo:
     width_mm: float | None = None
     fps: float | None = None
     source: str = "<python>"
+    n_frames: int | None = None
+    baseline_mm: float | None = None
 
     def __post_init__(self) -> None:
         X = np.asarray(self.pins_X, float)
@@ -115,7 +121,8 @@ class ExperimentInfo:
         return cls(pins_X=exp.tracked_points_rest, pin_names=exp.pins.pin_names,
                    clamp_x=tuple(clamp_x),
                    actuator_x=act_x, width_mm=float(exp.specimen.width_mm),
-                   fps=None if fps is None else float(fps), source=source)
+                   fps=None if fps is None else float(fps), source=source,
+                   n_frames=len(exp.load.times_s), baseline_mm=exp.calibration.baseline_mm)
 
 
 def experiment_info(experiment: "str | Path | Experiment | ExperimentInfo",

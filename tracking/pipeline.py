@@ -20,7 +20,8 @@ from softscope.errors import InputError
 from tracking.detect import DetectorConfig
 from tracking.experiment import ExperimentInfo, experiment_info
 from tracking.register import Registration, register_clamped, registration_function
-from tracking.stereo import StereoMatch, match_tracks, triangulate_tracks
+from tracking.stereo import (CalibrationScaleError, StereoMatch, match_tracks,
+                             triangulate_tracks)
 from tracking.track2d import (GROSS, LOST, MISSED, ONE_VIEW, TrackerConfig, Tracks2D,
                               flag_text, track_frames)
 from tracking.video import check_pair, open_frames
@@ -293,6 +294,10 @@ def load_cameras(path: str | Path) -> tuple[Camera, Camera]:
         for d in pair:
             if "K" not in d and "matrix" in d:  # aniposelib-style keys
                 from calibration.camera import rodrigues
+                from calibration.group import FISHEYE
+
+                if d.get("fisheye"):
+                    raise InputError(f"camera {d.get('name', 'cam')!r}: {FISHEYE}")
                 d = {"name": d.get("name", "cam"), "size": d["size"], "K": d["matrix"],
                      "dist": d.get("distortions", d.get("distortion", [0] * 5)),
                      "R": rodrigues(np.asarray(d.get("rotation", [0, 0, 0]), float)).tolist(),
@@ -302,6 +307,9 @@ def load_cameras(path: str | Path) -> tuple[Camera, Camera]:
         raise InputError(f"{path}: {exc}") from None
     except (TypeError, ValueError, KeyError) as exc:
         raise InputError(f"{path}: malformed camera entry: {exc}") from None
+    from calibration.group import CameraGroup
+
+    CameraGroup(tuple(out)).check_viewpoints(str(path))
     return out[0], out[1]
 
 
@@ -309,30 +317,63 @@ def track_files(left: str | Path, right: str | Path, calib: str | Path,
                 experiment: Any, *, fps: float | None = None,
                 truncate: bool = False, detector: DetectorConfig = DetectorConfig(),
                 tracker: TrackerConfig = TrackerConfig(), allow_lost: bool = False,
-                progress=None) -> TrackResult:
+                progress=None, calib_name: str | None = None) -> TrackResult:
     """:func:`track_stereo` on files: two videos (or image folders), a calibration, an
     experiment (a file path, a :class:`softscope.experiment.Experiment` or an
-    :class:`ExperimentInfo`)."""
+    :class:`ExperimentInfo`).
+
+    Before any tracking: the calibration is validated (cameras, viewpoints, its baseline
+    against the experiment's ``[calibration] baseline_mm`` when stated; an implausible
+    baseline otherwise is a warning in ``messages``), and the videos must have as many
+    frames as the experiment's load history (``load.times_s``): fewer are refused unless
+    ``truncate`` (then the missing frames are reported in ``messages``; they count as
+    unseen). After tracking, a calibration whose scale disagrees with the pins' material
+    coordinates is refused (:class:`tracking.stereo.CalibrationScaleError`).
+    ``calib_name`` names the calibration in messages (default: ``calib``).
+    """
+    from calibration.group import CameraGroup, check_scale
+
+    name = calib_name or str(calib)
     info = experiment_info(experiment)
     cams = load_cameras(calib)
+    where = f"{info.source}: calibration.baseline_mm"
+    note = check_scale(CameraGroup(cams), name, info.baseline_mm, where)
     L = open_frames(left, fps or info.fps)
     R = open_frames(right, fps or info.fps)
     n = check_pair(L, R, truncate)
+    missing = 0 if info.n_frames is None else info.n_frames - n
+    if missing > 0:
+        what = (f"{L.path} and {R.path} have {n} frames" if L.n_frames == R.n_frames
+                else f"{L.path} and {R.path} have {n} frames in common")
+        if not truncate:
+            raise InputError(f"{what} but the experiment's load history has {info.n_frames} "
+                             f"(load.times_s in {info.source}): {missing} frames missing; "
+                             f"pass --truncate to track the {n} frames (the missing ones then "
+                             "count as unseen), or give the whole videos")
     for src, cam in ((L, cams[0]), (R, cams[1])):
         if tuple(src.size) != tuple(cam.size):
             raise InputError(f"{src.path}: frames are {src.size[0]}x{src.size[1]} px but the "
                              f"calibration's camera {cam.name!r} is {cam.size[0]}x{cam.size[1]}")
     rate = L.fps or R.fps or fps or info.fps
     times = np.arange(n) / rate if rate else np.arange(n, dtype=float)
-    res = track_stereo(L.frames(), R.frames(), cams, info, times=times, n_frames=n,
-                       names=(str(L.path), str(R.path)), detector=detector, tracker=tracker,
-                       allow_lost=allow_lost, progress=progress)
+    try:
+        res = track_stereo(L.frames(), R.frames(), cams, info, times=times, n_frames=n,
+                           names=(str(L.path), str(R.path)), detector=detector,
+                           tracker=tracker, allow_lost=allow_lost, progress=progress)
+    except CalibrationScaleError as exc:
+        raise CalibrationScaleError(f"{name}: {exc}") from None
+    if note:
+        res.messages.append(note)
     if not rate:
         res.messages.append("no frame rate known (image folders, no --fps): time_s is the "
                             "frame index")
     if L.n_frames != R.n_frames:
         res.messages.append(f"frame counts differ ({L.path}: {L.n_frames}, {R.path}: "
                             f"{R.n_frames}); used the first {n} frames of each")
+    if missing > 0:
+        res.messages.append(f"the videos have {n} frames but the load history "
+                            f"{info.n_frames} (load.times_s): the last {missing} frames are "
+                            "missing and count as unseen (--truncate)")
     return res
 
 

@@ -15,9 +15,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibration.camera import Camera
-from softscope.errors import ComputationError
+from softscope.errors import ComputationError, InputError
 from tracking.track2d import GROSS, MISSED, ONE_VIEW, Tracks2D
 from tracking.triangulate import triangulate
+
+
+class CalibrationScaleError(InputError):
+    """The calibration's length unit disagrees with the experiment's pin coordinates (the
+    message does not name the calibration file: :func:`tracking.pipeline.track_files`
+    adds it)."""
+
+
+#: lengths in mm of the units a calibration may have been made in by mistake
+_UNITS = (("cm", 10.0), ("inches", 25.4), ("feet", 304.8), ("m", 1000.0))
 
 
 @dataclass(frozen=True)
@@ -63,9 +73,12 @@ def match_tracks(cameras: tuple[Camera, Camera], left: Tracks2D, right: Tracks2D
         # Points behind a camera are impossible: count them as a large residual.
         if not np.all(np.isfinite(X0)):
             res = np.inf
-        scores.append((res + 10 * sp, res, sp))
+        scores.append((res + 10 * sp, res, sp, d / spacing_mm))
     best = int(np.argmin([s[0] for s in scores]))
     chosen, other = scores[best], scores[1 - best]
+    if chosen[1] <= max_residual_px and chosen[2] > 0.25:
+        _scale_error(chosen[3], chosen[1],
+                     float(np.linalg.norm(cameras[1].center - cameras[0].center)))
     if not chosen[1] <= max_residual_px or chosen[2] > 0.25:
         raise ComputationError(
             f"the cameras' calibration does not fit the videos {left.name} and {right.name}: "
@@ -73,6 +86,26 @@ def match_tracks(cameras: tuple[Camera, Camera], left: Tracks2D, right: Tracks2D
             f"{chosen[1]:.2f} px and a {100 * chosen[2]:.0f} % error in the pin spacing "
             "(wrong calibration file, swapped left/right, or a moved camera?)")
     return StereoMatch(bool(best), float(chosen[1]), float(other[1]), float(chosen[2]))
+
+
+def _scale_error(ratio: np.ndarray, residual_px: float, baseline_mm: float) -> None:
+    """Raise CalibrationScaleError: the cameras fit the videos (small residual) but the pin
+    spacing in 3D is not the experiment's, so the calibration's length unit is not mm, or
+    ``pins.material_mm`` is wrong. The unit is named when every spacing is off by one
+    common factor that is one (cm, inches, feet, m)."""
+    r = ratio[np.isfinite(ratio) & (ratio > 0)]
+    f = float(np.median(r)) if r.size else float("nan")
+    common = r.size >= 2 and float(np.median(np.abs(r / f - 1))) <= 0.1
+    unit = next((f"the calibration looks like it is in {u}, not mm (convert it: a factor "
+                 f"{k:g})" for u, k in _UNITS
+                 if common and abs(np.log(1 / (f * k))) < np.log(1.2)),
+                "the calibration is not in mm (cm, m?), or pins.material_mm is wrong")
+    b = f"{baseline_mm:.1f}" if baseline_mm >= 1 else f"{baseline_mm:.2g}"
+    raise CalibrationScaleError(
+        f"its scale disagrees with the experiment's pins: the cameras fit the videos to "
+        f"{residual_px:.2f} px, but triangulated in the first frame the pins are {f:.3g} "
+        f"times as far apart as pins.material_mm says (median of {r.size} neighbours; the "
+        f"calibration's baseline is {b} mm): {unit}; softscope reads calibrations in mm")
 
 
 @dataclass(frozen=True)
