@@ -28,10 +28,32 @@ import numpy as np
 
 from softscope.errors import ComputationError, InputError
 
-__all__ = ["Outcome", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor"]
+__all__ = ["Outcome", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor",
+           "available_cores", "cap_workers"]
 
 Simulate = Callable[[Mapping[str, Any]], Any]
 Job = tuple[int, Mapping[str, Any]]
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS tells it, else
+    :func:`os.cpu_count`)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def cap_workers(workers: int) -> tuple[int, str | None]:
+    """Local worker processes to start for ``workers`` asked: at most the cores
+    (:func:`available_cores`), since more only compete for them (and each holds a model in
+    memory). Returns the number and a notice to print when it was capped, else None."""
+    cores = available_cores()
+    if workers <= cores:
+        return workers, None
+    return cores, (f"workers = {workers} is more than the {cores} cores of this machine: "
+                   f"using {cores} local processes (more would only compete for the cores; "
+                   "to run more simulations at once, give a Dask scheduler with --scheduler)")
 
 
 @dataclass(frozen=True)

@@ -222,11 +222,18 @@ def run(experiment: str | Path, left: str | Path | None = None,
     diagnose = dia.enabled if diagnose is None else diagnose
     alpha = dia.alpha if alpha is None else alpha
     exclude = tuple(dia.exclude if exclude is None else exclude)
-    for name, v, lo in (("workers", workers, 1), ("budget", budget, 1), ("levels", levels, 0)):
+    for name, v, lo in (("workers", workers, 1), ("budget", budget, 1), ("levels", levels, 0),
+                        ("seed", seed, 0)):
         if v < lo:
             raise InputError(f"--{name} must be >= {lo}, got {v}")
     if not 0 < alpha < 0.5:
         raise InputError(f"--alpha (false-alarm rate) must be in (0, 0.5), got {alpha}")
+    if not scheduler:
+        from inversion.executors import cap_workers
+
+        workers, note = cap_workers(workers)
+        if note:
+            say(note)
 
     left = Path(left) if left is not None else _pick_video(exp, base, "left")
     right = Path(right) if right is not None else _pick_video(exp, base, "right")
@@ -241,6 +248,10 @@ def run(experiment: str | Path, left: str | Path | None = None,
     force = Path(force) if force is not None else None
     if force is not None and not force.exists():
         raise InputError(f"{force}: load-cell force CSV not found")
+    if force is not None:       # read now, not after the calibration and the tracking
+        from softscope.commands.invert import read_force
+
+        read_force(force, exp, exp.observations.force_sigma_n)
     calib = Path(calib) if calib is not None else _resolve(base, exp.calibration.file)
     if calib is None:
         calib_left = Path(calib_left) if calib_left else _resolve(base, exp.calibration.left_dir)
@@ -357,6 +368,16 @@ def run(experiment: str | Path, left: str | Path | None = None,
         stage("calibrate", key, [calib_json, *exports], do_calib,
               f"calibrating from {calib_left} and {calib_right}")
 
+    # ---- the calibration's unit: against the experiment's stated baseline, or a warning
+    from calibration.group import CameraGroup, check_scale
+
+    cal_name = str(calib) if calib is not None else str(calib_json)
+    scale_note = check_scale(CameraGroup.load(calib_json), cal_name,
+                             exp.calibration.baseline_mm,
+                             f"{exp_path}: calibration.baseline_mm")
+    if scale_note:
+        say(f"[calibrate] warning: {scale_note}")
+
     # ---- track
     tdir = out / "track"
     traj = tdir / "trajectories.csv"
@@ -366,11 +387,12 @@ def run(experiment: str | Path, left: str | Path | None = None,
         from tracking.pipeline import track_files
 
         res = track_files(left, right, calib_json, exp_path, truncate=truncate,
-                          progress=wrap("track", "frame"))
+                          progress=wrap("track", "frame"), calib_name=cal_name)
         res.write(tdir)
         s = res.summary()
         for m in res.messages:
-            say(f"[track] warning: {m}")
+            if m != scale_note:         # (said at the calibration)
+                say(f"[track] warning: {m}")
         say(f"[track] {s['pin_frames_3d']} of {s['pin_frames_total']} pin-frames in 3D, "
             f"registration residual {s['registration_residual_mm']:.3f} mm")
     stage("track", key, [traj, tdir / "trajectories.npz", tdir / "tracking_summary.json"],

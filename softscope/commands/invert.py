@@ -310,7 +310,7 @@ def _num(cell: str, path: Path, line: int, col: str) -> float:
 
 def _rows(path: Path, required: tuple[str, ...]) -> tuple[list[str], list[tuple[int, dict]]]:
     try:
-        fh = path.open(newline="", encoding="utf-8")
+        fh = path.open(newline="", encoding="utf-8-sig")    # (a spreadsheet's BOM)
     except FileNotFoundError:
         raise InputError(f"{path}: file not found") from None
     except IsADirectoryError:
@@ -503,6 +503,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         raise InputError(f"--batch must be >= 1, got {batch}")
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if seed < 0:
+        raise InputError(f"--seed must be >= 0, got {seed}")
     if levels < 0:
         raise InputError(f"--levels must be >= 0, got {levels}")
     if grading is not None and not (np.isfinite(grading) and 0 <= grading <= 50):
@@ -512,6 +514,10 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         from fem.element import check_element
 
         check_element(element)
+    if not scheduler:
+        from inversion.executors import cap_workers
+
+        workers, _ = cap_workers(workers)    # (the CLI prints the notice)
     exp_path, obs_path = Path(experiment), Path(observed)
     exp = load_experiment(exp_path)
     y, s = read_trajectories(obs_path, exp, sigma_mm)
@@ -670,6 +676,12 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
             setattr(args, name, getattr(inv, name))
     if args.mesh is None and inv.mesh:
         args.mesh = ",".join(str(v) for v in inv.mesh)
+    if not args.scheduler and args.workers >= 1:
+        from inversion.executors import cap_workers
+
+        args.workers, note = cap_workers(args.workers)
+        if note:
+            ctx.info(f"softscope invert: {note}")
     if args.force is None:
         from softscope.experiment import load_experiment
 
