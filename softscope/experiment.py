@@ -258,7 +258,8 @@ class Board(_Strict):
 class Calibration(_Strict):
     """Where the calibration comes from: an existing ``file`` (softscope JSON, OpenCV YAML
     or aniposelib TOML) or board images (``left_dir``, ``right_dir`` and ``board``); paths
-    are relative to the experiment file."""
+    are relative to the experiment file. ``baseline_mm``: the rig's measured baseline, to
+    check the calibration's length unit against (see :func:`calibration.group.check_scale`)."""
 
     file: str | None = None
     left_dir: str | None = None

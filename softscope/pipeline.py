@@ -188,12 +188,15 @@ def run(experiment: str | Path, left: str | Path | None = None,
     calib : an existing calibration (softscope JSON, OpenCV YAML, aniposelib TOML) instead
         of calibrating from ``calib_left`` / ``calib_right`` board images with ``board``.
     force : the load cell's CSV (``frame,time_s,force_N[,sigma_N]``).
-    workers, scheduler, budget, seed, mesh, levels : the inversion's (``[inversion]``).
+    workers, scheduler, budget, seed, mesh, levels : the inversion's (``[inversion]``);
+        ``workers`` above the machine's cores is lowered to them (with a notice to ``info``).
     diagnose, alpha, exclude : the diagnosis's (``[diagnosis]``).
     report, rerun : write ``report.html`` / ``run.rrd`` at the end.
     redo : stages to run again even when cached (``"all"`` for every one).
     truth : a data_synth ``truth.json``: the result is then compared with the truth.
-    truncate : videos of different lengths: pair the first min(n) frames (default: refuse).
+    truncate : videos of different lengths: pair the first min(n) frames; videos shorter
+        than the load history (``load.times_s``): fit the frames there are, the missing ones
+        unseen (default: refuse both).
     info : callable receiving one status line per stage.
     progress : ``progress(iterable=None, total=None, desc=, unit=)`` returning a tqdm-like
         bar (the CLI's); None: silent.

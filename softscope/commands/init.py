@@ -86,6 +86,7 @@ right = "right.mp4"
 left_dir = "calib/left"
 right_dir = "calib/right"
 # file = "calib.json"      # softscope JSON, OpenCV YAML or aniposelib TOML
+# baseline_mm = 200.0      # the cameras' distance as measured: checks the calibration's unit
 
 [calibration.board]
 type = "charuco"           # or "chessboard" (squares_x/y count squares)

@@ -231,7 +231,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "without any, the moduli's common scale is not identifiable")
     p.add_argument("--workers", type=int, metavar="N",
                    help="local worker processes (default: [inversion] workers, else 2; "
-                   "1 = in this process)")
+                   "1 = in this process; at most the machine's cores)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="a Dask scheduler (tcp://host:8786) to run the simulations on")
     p.add_argument("--resume", action="store_true",

@@ -25,7 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help="run folder (created; reused as a cache when it exists)")
     p.add_argument("--truncate", action="store_true", help="videos of different lengths: "
-                   "pair the first min(n) frames (default: refuse)")
+                   "pair the first min(n) frames; videos shorter than the load history "
+                   "(load.times_s): fit the frames there are, the missing ones unseen "
+                   "(default: refuse both)")
     g = p.add_argument_group("calibration (default: the experiment file's [calibration])")
     g.add_argument("--calib", metavar="FILE", help="an existing calibration (softscope JSON, "
                    "OpenCV YAML, aniposelib TOML)")
@@ -35,7 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("inversion (default: the experiment file's [inversion])")
     g.add_argument("--force", metavar="CSV", help="load-cell force CSV (frame,time_s,force_N"
                    "[,sigma_N])")
-    g.add_argument("--workers", type=int, metavar="N", help="local worker processes")
+    g.add_argument("--workers", type=int, metavar="N", help="local worker processes (at "
+                   "most the machine's cores)")
     g.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (tcp://host:8786)")
     g.add_argument("--budget", type=int, metavar="N", help="simulations for the inversion")
     g.add_argument("--seed", type=int, help="random seed")

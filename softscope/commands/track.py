@@ -29,7 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frame rate for image folders (videos carry their own)")
     p.add_argument("--truncate", action="store_true",
                    help="if the two recordings have different frame counts, pair the first "
-                        "min(n) frames instead of refusing")
+                        "min(n) frames instead of refusing; if they have fewer frames than "
+                        "the load history (load.times_s), track them and report the "
+                        "missing ones (they count as unseen) instead of refusing")
     p.add_argument("--allow-lost", action="store_true",
                    help="write the results even if a pin is lost for good (its rows stay "
                         "empty and flagged 'lost')")
