@@ -147,6 +147,10 @@ def test_seed_below_zero_is_refused_before_any_stage(rig, tmp_path, capsys):
                str(tmp_path / "not-read.csv"), "--out", str(tmp_path / "inv"), "--seed", "-1",
                "-q"])
     _one_line_error(rc, _err(capsys), "invert", "--seed", "-1")
+    for command in ("synth", "demo"):                   # refused before rendering
+        rc = main([command, "--out", str(tmp_path / command), "--seed", "-1", "-q"])
+        _one_line_error(rc, _err(capsys), command, "--seed", "-1")
+        assert not (tmp_path / command).exists()
 
 
 def test_a_bad_force_csv_is_refused_before_calibration(rig, tmp_path, capsys):

@@ -146,6 +146,10 @@ def main(out: str | Path = "softscope-demo", effect: str = "gravity", seed: int 
 
 
 def run(args: argparse.Namespace, ctx: Any) -> int:
+    from softscope.errors import InputError
+
+    if args.seed < 0:      # (before the recording is rendered)
+        raise InputError(f"--seed must be >= 0, got {args.seed}")
     ctx.info("softscope demo: a rendered stereo recording of a soft beam with a hidden stiff "
              "membrane and a physical effect its experiment file does not mention")
     doc = main(args.out, args.effect, args.seed, args.workers, args.budget,

@@ -83,6 +83,8 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
         return 0
     if not args.out:
         raise InputError("--out DIR is required")
+    if args.seed < 0:
+        raise InputError(f"--seed must be >= 0, got {args.seed}")
     from data_synth.dataset import write_dataset
     from data_synth.render import RenderSettings
 
