@@ -342,14 +342,11 @@ def track_files(left: str | Path, right: str | Path, calib: str | Path,
     R = open_frames(right, fps or info.fps)
     n = check_pair(L, R, truncate)
     missing = 0 if info.n_frames is None else info.n_frames - n
-    if missing > 0:
-        what = (f"{L.path} and {R.path} have {n} frames" if L.n_frames == R.n_frames
-                else f"{L.path} and {R.path} have {n} frames in common")
-        if not truncate:
-            raise InputError(f"{what} but the experiment's load history has {info.n_frames} "
-                             f"(load.times_s in {info.source}): {missing} frames missing; "
-                             f"pass --truncate to track the {n} frames (the missing ones then "
-                             "count as unseen), or give the whole videos")
+    if missing > 0 and not truncate:        # (then the two have the same count)
+        raise InputError(f"{L.path} and {R.path} have {n} frames but the experiment's load "
+                         f"history has {info.n_frames} (load.times_s in {info.source}): "
+                         f"{missing} frames missing; pass --truncate to track the {n} frames "
+                         "(the missing ones then count as unseen), or give the whole videos")
     for src, cam in ((L, cams[0]), (R, cams[1])):
         if tuple(src.size) != tuple(cam.size):
             raise InputError(f"{src.path}: frames are {src.size[0]}x{src.size[1]} px but the "
