@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -286,21 +287,33 @@ def _follow(xs: np.ndarray, ends: Sequence[float], fixed: Sequence[float]) -> np
 class ForwardModel:
     """Callable forward model: ``model(params) -> {"pins": ..., "force": ...}``.
 
-    Picklable; the FE set-up is rebuilt lazily in each process (once) and cached.
+    Picklable; the FE set-up is rebuilt lazily in each process and thread (once) and
+    cached there. Safe to call from several threads at once (a Dask worker runs one task
+    per thread): each thread has its own linear solvers, which keep their factorisation
+    between calls.
     """
 
     def __init__(self, problem: BeamProblem):
         self.problem = problem
-        self._cache: dict[str, Any] = {}
-        self._pid = None
+        self._local = threading.local()
 
     def __getstate__(self):
         return {"problem": self.problem}
 
     def __setstate__(self, state):
         self.problem = state["problem"]
-        self._cache = {}
-        self._pid = None
+        self._local = threading.local()
+
+    @property
+    def _cache(self) -> dict[str, Any]:
+        """This process's and thread's FE set-up (meshes, reference geometry, sparsity
+        patterns, solvers): built on first use there, reused by every later call there.
+        A forked child starts its own (the pid differs)."""
+        local = self._local
+        if getattr(local, "pid", None) != os.getpid():
+            local.cache = {}
+            local.pid = os.getpid()
+        return local.cache
 
     # ------------------------------------------------------------------ set-up
     def parameters(self, params: Mapping[str, float] | None = None) -> dict[str, float]:
@@ -467,9 +480,6 @@ class ForwardModel:
         ``full_field`` adds ``"u"`` (T, N, 3), the nodal displacements of :meth:`mesh`.
         A rate-independent solve also returns its solved levels, ``"lift_levels"`` (L,) mm
         and ``"pins_levels"`` (L, P, 3), for :meth:`pins_at_lift`."""
-        if self._pid != os.getpid():
-            self._cache = {}
-            self._pid = os.getpid()
         full = self.parameters(params)
         p = self.problem
         model = self.build(full)
