@@ -278,12 +278,15 @@ class ObservationFiles(_Strict):
 
 
 class Inversion(_Strict):
-    """``[inversion]``: the budget and how to run the simulations (CLI flags override)."""
+    """``[inversion]``: the budget and how to run the simulations (CLI flags override).
+
+    No Dask scheduler: softscope would connect to it and send it the model (pickled), so
+    where the simulations run is the command line's or the API's choice, never a shared
+    file's (``--scheduler ADDRESS``, ``scheduler=``); a file naming one is refused."""
 
     budget: Annotated[int, Field(ge=1)] = 150
     batch: Annotated[int, Field(ge=1)] = 10
     workers: Annotated[int, Field(ge=1)] = 2
-    scheduler: str | None = None
     seed: Annotated[int, Field(ge=0)] = 0
     mesh: Annotated[list[Annotated[int, Field(ge=1)]],
                     Field(min_length=3, max_length=3)] | None = None
@@ -297,6 +300,16 @@ class Inversion(_Strict):
     #: extra node planes through the thickness, heights in mm above the bottom face (e.g.
     #: [0.3]: a thin layer of cells just above a bottom film; docs/fe_inversion.md)
     z_planes: list[Annotated[float, Field(gt=0)]] = []
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_scheduler(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "scheduler" in data:
+            raise ValueError("scheduler: an experiment file cannot choose where the "
+                             "simulations run (softscope would send the model to that "
+                             "address); remove the line and pass --scheduler ADDRESS on the "
+                             "command line (or scheduler= in the Python API)")
+        return data
 
 
 class Diagnosis(_Strict):

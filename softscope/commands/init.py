@@ -130,7 +130,8 @@ scale = "log"
 [inversion]
 budget = 150               # simulations
 batch = 10                 # simulations proposed at once
-workers = 2                # local processes; or scheduler = "tcp://host:8786" (Dask)
+workers = 2                # local processes (a Dask cluster: --scheduler ADDRESS on the
+                           # command line; an experiment file cannot name one)
 seed = 0
 # mesh = [40, 6, 4]        # FE cells (default: about 2.5 mm along x)
 
