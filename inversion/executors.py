@@ -28,7 +28,8 @@ import numpy as np
 
 from softscope.errors import ComputationError, InputError
 
-__all__ = ["Outcome", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor"]
+__all__ = ["Outcome", "SerialExecutor", "ProcessExecutor", "DaskExecutor", "make_executor",
+           "scheduler_address"]
 
 Simulate = Callable[[Mapping[str, Any]], Any]
 Job = tuple[int, Mapping[str, Any]]
@@ -434,6 +435,27 @@ class _SetupOnce:
             _setup(self.simulate)
             self._ready = True
         return self.simulate(params)
+
+
+def scheduler_address(scheduler: Any) -> str | None:
+    """What the simulations run on, for the records: a scheduler address as given, the
+    address of a ``distributed.Client``'s scheduler, or None (no scheduler: local).
+
+    Raises
+    ------
+    InputError
+        ``scheduler`` is neither an address (str) nor a ``Client``.
+    """
+    if scheduler is None or isinstance(scheduler, str):
+        return scheduler
+    try:
+        from distributed import Client
+    except ImportError:
+        Client = None
+    if Client is not None and isinstance(scheduler, Client):
+        return str(scheduler.scheduler.address)
+    raise InputError("scheduler must be a Dask scheduler address (tcp://host:8786) or a "
+                     f"distributed.Client, got {type(scheduler).__name__}")
 
 
 def make_executor(simulate: Simulate, executor: Any = None, *, n_workers: int | None = None,

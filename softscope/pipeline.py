@@ -170,7 +170,7 @@ def run(experiment: str | Path, left: str | Path | None = None,
         calib: str | Path | None = None, calib_left: str | Path | None = None,
         calib_right: str | Path | None = None, board: str | Path | None = None,
         force: str | Path | None = None, workers: int | None = None,
-        scheduler: str | None = None, budget: int | None = None, seed: int | None = None,
+        scheduler: Any = None, budget: int | None = None, seed: int | None = None,
         mesh: Sequence[int] | None = None, levels: int | None = None,
         diagnose: bool | None = None, alpha: float | None = None,
         exclude: Sequence[str] | None = None, report: bool = True, rerun: bool = True,
@@ -188,7 +188,10 @@ def run(experiment: str | Path, left: str | Path | None = None,
     calib : an existing calibration (softscope JSON, OpenCV YAML, aniposelib TOML) instead
         of calibrating from ``calib_left`` / ``calib_right`` board images with ``board``.
     force : the load cell's CSV (``frame,time_s,force_N[,sigma_N]``).
-    workers, scheduler, budget, seed, mesh, levels : the inversion's (``[inversion]``).
+    workers, budget, seed, mesh, levels : the inversion's (``[inversion]``).
+    scheduler : where the simulations run instead of local processes: a Dask scheduler
+        address (``"tcp://host:8786"``) or a ``distributed.Client``. Never taken from the
+        experiment file (a file naming one is refused).
     diagnose, alpha, exclude : the diagnosis's (``[diagnosis]``).
     report, rerun : write ``report.html`` / ``run.rrd`` at the end.
     redo : stages to run again even when cached (``"all"`` for every one).
@@ -198,6 +201,7 @@ def run(experiment: str | Path, left: str | Path | None = None,
     progress : ``progress(iterable=None, total=None, desc=, unit=)`` returning a tqdm-like
         bar (the CLI's); None: silent.
     """
+    from inversion.executors import scheduler_address
     from softscope.experiment import load_experiment
 
     t_run = time.time()
@@ -214,7 +218,7 @@ def run(experiment: str | Path, left: str | Path | None = None,
     redo_set = set(STAGES) if "all" in redo else set(redo)
     inv, dia = exp.inversion, exp.diagnosis
     workers = inv.workers if workers is None else workers
-    scheduler = inv.scheduler if scheduler is None else scheduler
+    where = scheduler_address(scheduler)    # InputError for neither an address nor a Client
     budget = inv.budget if budget is None else budget
     seed = inv.seed if seed is None else seed
     mesh = inv.mesh if mesh is None else mesh
@@ -264,7 +268,7 @@ def run(experiment: str | Path, left: str | Path | None = None,
         "calib_right": str(calib_right.resolve()) if calib is None else None,
         "force": str(force.resolve()) if force else None,
         "truth": str(Path(truth).resolve()) if truth else None}
-    man.doc["options"] = {"workers": workers, "scheduler": scheduler, "budget": budget,
+    man.doc["options"] = {"workers": workers, "scheduler": where, "budget": budget,
                           "seed": seed, "mesh": list(mesh) if mesh else None,
                           "levels": levels, "diagnose": diagnose, "alpha": alpha,
                           "exclude": list(exclude)}
@@ -413,7 +417,8 @@ def run(experiment: str | Path, left: str | Path | None = None,
             if b is not None:
                 b.close()
     stage("invert", key, [inv_json], do_invert,
-          f"fitting {', '.join(exp.unknown_names)} (budget {budget})")
+          f"fitting {', '.join(exp.unknown_names)} (budget {budget}"
+          + (f"; simulations on the Dask scheduler at {where})" if where else ")"))
 
     # ---- diagnose
     ddir = out / "diagnose"

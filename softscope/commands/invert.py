@@ -473,7 +473,7 @@ def _z_planes(text: str | None) -> tuple[float, ...] | None:
 
 # --------------------------------------------------------------------------- the command
 def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
-           force: str | Path | None = None, workers: int = 2, scheduler: str | None = None,
+           force: str | Path | None = None, workers: int = 2, scheduler: Any = None,
            resume: bool = False, budget: int = 150, batch: int = 10, seed: int = 0,
            mesh: tuple[int, int, int] | None = None, levels: int = 32,
            sigma_mm: float | None = None, force_sigma_n: float | None = None,
@@ -487,7 +487,8 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
     """Run the inversion of an experiment and write ``out/result.json``.
 
     Parameters are those of the command line (see ``softscope invert --help``);
-    ``progress`` is called with every :class:`inversion.Progress`.
+    ``scheduler`` is a Dask scheduler address or a ``distributed.Client``; ``progress`` is
+    called with every :class:`inversion.Progress`.
 
     Returns
     -------
@@ -495,8 +496,10 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
         The content of ``result.json``.
     """
     from inversion import ObservationBlock, Observations, optimize
+    from inversion.executors import scheduler_address
     from softscope.experiment import load_experiment
 
+    where = scheduler_address(scheduler)    # InputError for neither an address nor a Client
     if budget < 1:
         raise InputError(f"--budget must be >= 1, got {budget}")
     if batch < 1:
@@ -581,13 +584,15 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                                   actuator_x=act_x, y=y, sigma=s)
     space = exp.space()
     executor: Any
-    if scheduler:
+    if scheduler is not None and not isinstance(scheduler, str):
+        executor = scheduler                # a distributed.Client
+    elif scheduler:
         executor = scheduler if "://" in scheduler else f"tcp://{scheduler}"
     else:
         executor = "serial" if workers == 1 else "processes"
     t0 = time.time()
     res = optimize(model, space, obs, budget=budget, batch_size=batch, executor=executor,
-                   n_workers=None if scheduler or workers == 1 else workers, timeout=timeout,
+                   n_workers=None if where or workers == 1 else workers, timeout=timeout,
                    journal=str(journal), seed=seed, callback=progress, check=check,
                    check_label=None if check is None else
                    f"the {'x'.join(map(str, check.problem.mesh))} mesh",
@@ -648,7 +653,7 @@ def invert(experiment: str | Path, observed: str | Path, out: str | Path, *,
                   "refined_on_check_mesh": bool(check_steps),
                   "frame": frame_doc, "pin_height_mm": float(exp.pins.height_mm or 0.0),
                   "defaults": dict(problem.defaults)},
-        "executor": scheduler or (f"{workers} local processes" if workers > 1
+        "executor": where or (f"{workers} local processes" if workers > 1
                                   else "in-process"),
         "journal": str(journal),
         "inversion": res.to_dict(trials=False),
@@ -665,7 +670,7 @@ def run(args: argparse.Namespace, ctx: Any) -> int:
     from softscope.experiment import load_experiment as _load
 
     inv = _load(args.experiment).inversion      # the file's [inversion]: flags override it
-    for name in ("workers", "budget", "batch", "seed", "levels", "scheduler"):
+    for name in ("workers", "budget", "batch", "seed", "levels"):
         if getattr(args, name) is None:
             setattr(args, name, getattr(inv, name))
     if args.mesh is None and inv.mesh:
