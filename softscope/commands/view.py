@@ -9,6 +9,10 @@ run are skipped with a note. Entity paths and the layout: docs/viewing.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -171,18 +175,47 @@ def rerun_executable() -> str:
     return exe
 
 
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """Context: SIGTERM and SIGHUP raise ``SystemExit(128 + signal)`` inside it, so that
+    the code there cleans up (their default action ends this process at once, leaving a
+    child server behind); the previous handlers come back on exit. Only in the main
+    thread, where Python delivers signals."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: Any) -> None:
+        raise SystemExit(128 + signum)
+
+    sigs = [getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    old = {s: signal.signal(s, stop) for s in sigs}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def _serve_web(path: Path, args: argparse.Namespace, ctx: Any) -> None:
-    """Host the web viewer on the saved recording with rerun's own server, until Ctrl-C."""
+    """Host the web viewer on the saved recording with rerun's own server, until Ctrl-C,
+    SIGTERM or SIGHUP; the server is stopped with it (terminated, killed after 10 s)."""
     import subprocess
 
     cmd = [rerun_executable(), "--serve-web", "--bind", args.bind,
            "--port", str(args.grpc_port), "--web-viewer-port", str(args.web_port), str(path)]
     host = "127.0.0.1" if args.bind in ("0.0.0.0", "::") else args.bind
     ctx.info(f"web viewer on http://{host}:{args.web_port} (bound to {args.bind}; Ctrl-C stops)")
-    proc = subprocess.Popen(cmd)
-    try:
-        proc.wait()
-    except KeyboardInterrupt:
-        proc.terminate()
-        proc.wait(timeout=10)
-        raise
+    proc = None
+    with _stop_on_signals():
+        try:
+            proc = subprocess.Popen(cmd)
+            proc.wait()
+        finally:
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
