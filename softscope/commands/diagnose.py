@@ -150,17 +150,25 @@ class PipelineModel:
             return fm
         key = (which, round(dz, 9), round(float(cz), 9), round(float(wz), 9))
         cache = self.__dict__.setdefault("_moved", {})
-        if key not in cache:
+        hit = cache.get(key)
+        if hit is None:
             import dataclasses
 
             from fem.forward import ForwardModel
 
             p = fm.problem
             zb = tuple(p.z_breaks) + (cz - wz + dz, cz + wz + dz)
-            if len(cache) >= 6:
-                cache.pop(next(iter(cache)))
-            cache[key] = ForwardModel(dataclasses.replace(p, z_breaks=zb))
-        return cache[key]
+            moved = ForwardModel(dataclasses.replace(p, z_breaks=zb))
+            # threads of one Dask worker share this cache: evict without assuming that
+            # the oldest entry is still there, and return the local model
+            while len(cache) >= 6:
+                try:
+                    cache.pop(next(iter(cache)), None)
+                except (StopIteration, RuntimeError):
+                    break
+            cache[key] = moved
+            return moved
+        return hit
 
     def _observed(self, allp: np.ndarray, corrections: dict, obs: dict) -> np.ndarray:
         """The pins as observed (F, P, 3) from the FE pins and their normal stencil
@@ -408,6 +416,12 @@ def diagnose_files(experiment, observed, fit, out, *, alpha=0.01, exclude=(), wo
     t0 = time.perf_counter()
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if not scheduler:
+        from inversion.executors import cap_workers
+
+        workers, note = cap_workers(workers)
+        if note:
+            say(note)
     if not 0 < alpha < 0.5:
         raise InputError(f"--alpha (false-alarm rate) must be in (0, 0.5), got {alpha}")
     exp_path, obs_path, fit_path, out = Path(experiment), Path(observed), Path(fit), Path(out)
