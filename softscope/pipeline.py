@@ -949,8 +949,13 @@ def _combine(exp: Any, exp_path: Path, out: Path, man: _Manifest,
                 ident = st_after.get(k, "identified")
                 entry = {kk: vv for kk, vv in params[k].items()
                          if kk not in ("factor", "interval", "sigma", "note")}
-                entry.update(value=after[k], base_value=params[k].get("value"),
-                             sigma=sig_after.get(k),
+                # the refitted model's statistical sigma, never below the base fit's
+                # relative one (that carries the inversion's discretisation share)
+                sg = sig_after.get(k)
+                b_sg, b_val = params[k].get("sigma"), params[k].get("value")
+                if sg is not None and isinstance(b_sg, (int, float)) and b_val:
+                    sg = max(float(sg), abs(float(b_sg) / float(b_val) * float(after[k])))
+                entry.update(value=after[k], base_value=params[k].get("value"), sigma=sg,
                              status="refitted" if found else "polished")
                 if ident == "not identifiable":
                     c = combos.get(k)
@@ -1045,6 +1050,8 @@ def _fmt_value(v: Mapping[str, Any]) -> str:
     if v.get("factor"):
         # a sigma factor x/ 1.0015 is +- 0.15 %: say it as a percentage
         s += f" +- {(v['factor'] - 1) * 100:.2g} %"
+    elif v.get("sigma") is not None and v.get("unit") == "Pa" and val:
+        s += f" +- {abs(v['sigma'] / val) * 100:.2g} %"      # moduli: relative
     elif v.get("sigma") is not None:
         s += f" +- {v['sigma']:.2g}"
     if st and st != "identified":

@@ -100,6 +100,13 @@ EXPERIMENT_CASES = [
                  id="box-over-the-end"),
     pytest.param(_no_membrane_box(-10.0, 20.0), "stiff_box.x_min_mm",
                  id="box-before-the-start"),
+    pytest.param(lambda d: d["boundary_conditions"].__setitem__(2, {
+        "type": "clamp", "x_min_mm": 50.0, "x_max_mm": 50.0, "motion": "lift"}),
+                 "boundary_conditions[2]", id="empty-clamp-inside-the-specimen"),
+    pytest.param(lambda d: d["load"].update(lift_reference="sagged"), "load.lift_reference",
+                 id="unknown-lift-reference"),
+    pytest.param(lambda d: d["membrane"].update(model="shell"), "membrane.model",
+                 id="unknown-membrane-model"),
     pytest.param(lambda d: d["specimen"].update(length_mm="100"), "specimen.length_mm",
                  id="string-number"),
     pytest.param(lambda d: d["inversion"].update(budget=True), "inversion.budget",

@@ -85,7 +85,7 @@ lift_mm = [0.0, 10.0, 20.0, 10.0, 0.0]
 # What the lift is measured from: "gripped_rest" (from where the actuator took hold of the
 # specimen at rest, after any sag: no rest offset possible), "nominal" (from a position set
 # before mounting: a rest offset is possible) or "unstated".
-lift_reference = "{lift_reference}"
+lift_reference = "unstated"
 
 [video]                    # or pass --left/--right to softscope run
 fps = 30.0
@@ -193,7 +193,8 @@ def write_template(out: str | Path = "experiment.toml", force: bool = False,
         raise InputError(f"{out} exists: pass --force to overwrite it")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(TEMPLATE.replace("{lift_reference}", lift_reference),
+        out.write_text(TEMPLATE.replace('lift_reference = "unstated"',
+                                        f'lift_reference = "{lift_reference}"'),
                        encoding="utf-8")
     except OSError as exc:
         raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
