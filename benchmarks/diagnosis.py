@@ -456,37 +456,48 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         return rows
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="diag-bench-"))
     work.mkdir(parents=True, exist_ok=True)
-    rows = []
-    calib = None
     cases = matrix(args.seeds, args.quick)
     if args.only:
         cases = [c for c in cases if any(c[0].startswith(o) for o in args.only)] or cases[:0]
+    calib: list[Path] = []
+
+    def one(case):
+        name, effects, seed, extra = case
+        row = run_case(work, name, effects, seed, calib[0] if calib else None,
+                       budget=args.budget, workers=args.workers, levels=args.levels,
+                       rediagnose=args.rediagnose, **extra)
+        if not calib:
+            calib.append(Path(row["calib"]))
+        return row
+
+    rows = _run_all(cases, one, work, args)
+    print(table(rows))
+    print(summary_line(rows))
+    return rows
+
+
+def _run_all(cases, one, work: Path, args) -> list[dict[str, Any]]:
+    """Each case through ``one(case) -> row`` (a failed case is a printed line, not the
+    end); the rows written to ``--json`` as they come (an interrupted matrix keeps them)."""
+    rows = []
     try:
-        for name, effects, seed, extra in cases:
+        for case in cases:
             t0 = time.time()
             try:
-                row = run_case(work, name, effects, seed, calib, budget=args.budget,
-                               workers=args.workers, levels=args.levels,
-                               rediagnose=args.rediagnose, **extra)
+                row = one(case)
             except Exception as exc:  # noqa: BLE001 - a failed case is a row, not the end
-                print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
+                print(f"{case[0]}: FAILED: {type(exc).__name__}: {exc}", flush=True)
                 continue
-            if calib is None:
-                calib = Path(row["calib"])
             rows.append(row)
-            if args.json:  # as we go: a long matrix interrupted keeps its rows
+            if args.json:
                 Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
-            print(f"{name}: {row['verdict']}, found {row['found']}, chi2/dof "
+            print(f"{case[0]}: {row['verdict']}, found {row['found']}, chi2/dof "
                   f"{row['chi2_before']:.3g} -> {row['chi2_after']:.3g} "
                   f"({time.time() - t0:.0f} s)", flush=True)
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
     print()
-    print(table(rows))
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
-    print(summary_line(rows))
     return rows
 
 
@@ -501,27 +512,9 @@ def main_variants(args) -> list[dict[str, Any]]:
     cases = variant_matrix()
     if args.only:
         cases = [c for c in cases if any(c[0].startswith(o) for o in args.only)]
-    rows = []
-    try:
-        for name, beam, effects, seed, ref in cases:
-            t0 = time.time()
-            try:
-                row = run_variant(work, name, beam, effects, seed, ref, budget=args.budget,
-                                  workers=args.workers, levels=args.levels,
-                                  rediagnose=args.rediagnose)
-            except Exception as exc:  # noqa: BLE001 - a failed case is a row, not the end
-                print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
-                continue
-            rows.append(row)
-            if args.json:
-                Path(args.json).write_text(json.dumps(rows, indent=2, default=str))
-            print(f"{name}: {row['verdict']}, found {row['found']}, chi2/dof "
-                  f"{row['chi2_before']:.3g} -> {row['chi2_after']:.3g} "
-                  f"({time.time() - t0:.0f} s)", flush=True)
-    finally:
-        if not args.keep:
-            shutil.rmtree(work, ignore_errors=True)
-    print()
+    rows = _run_all(cases, lambda c: run_variant(work, *c, budget=args.budget,
+                                                 workers=args.workers, levels=args.levels,
+                                                 rediagnose=args.rediagnose), work, args)
     print(variants_table(rows))
     print(variants_line(rows))
     return rows

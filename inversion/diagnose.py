@@ -402,8 +402,16 @@ def _lsq_step(J: np.ndarray, r: np.ndarray, rcond: float = 1e-3) -> np.ndarray:
     singular value is below ``rcond`` times the largest left out (the moduli's common scale
     without a force, for one: a flat direction must not be walked to the bounds)."""
     n = np.linalg.norm(J, axis=0)
-    n = np.where(n > 0, n, 1.0)
-    return np.linalg.lstsq(J / n, -r, rcond=rcond)[0] / n
+    # a column with (next to) no effect is left out, not normalised up to the others' size:
+    # normalised, its finite-difference noise asks for a huge step (a modulus without a
+    # force, whose scale nothing fixes), and the trust region then shrinks every other
+    # parameter's step to nothing (the refits "never moved")
+    live = n > 1e-6 * max(float(n.max()) if n.size else 0.0, 1e-300)
+    step = np.zeros(J.shape[1])
+    if live.any():
+        nl = n[live]
+        step[live] = np.linalg.lstsq(J[:, live] / nl, -r, rcond=rcond)[0] / nl
+    return step
 
 
 def _fd_points(co: _Coords, x: np.ndarray, params: Mapping[str, float],

@@ -139,3 +139,26 @@ def test_a_base_fit_stranded_on_a_bound_with_failed_simulations_is_restarted():
     assert rec["restarted"] and rec["stranded"] == ["E_a"]
     assert base["E_a"] == pytest.approx(10 ** 8) and base["E_b"] == 4e5
     assert "restarted it from the range's centre" in rec["note"]
+
+
+def test_a_modulus_flat_up_to_solver_noise_does_not_freeze_the_refits():
+    """A homogeneous beam without a force: E_b's column is the FE solver's noise. It must
+    not take the Gauss-Newton step (normalised up, it asked for a step of 1e11 and the
+    trust region froze every other parameter: the refits "never moved")."""
+
+    def noisy(p):
+        out = simulate({**p, "E_a": 300 * p["E_b"]})
+        # the solver's tolerance: a response to E_b at 1e-9 mm, not smooth
+        out["pins"] = out["pins"] + 1e-9 * np.sin(1e6 * np.log(p["E_b"]))
+        return out
+
+    rng = np.random.default_rng(0)
+    y = noisy({**TRUTH, "lift_scale": 1.04})["pins"]
+    obs = Observations([ObservationBlock("pins", y + SIGMA * rng.standard_normal(y.shape),
+                                         SIGMA)])
+    cands = [c for c in library() if c.name in ("actuator_error", "clamp_slip")]
+    d = diagnose(noisy, obs, space(("E_b",)), {"E_b": 3091.0}, lift=lift_of(TIMES),
+                 candidates=cands, scale_group=("E_b",))
+    assert d.found and d.found[0]["effect"] == "actuator_error", d.summary()
+    assert abs(d.found[0]["values"]["lift_scale"] - 1.04) < 0.004
+    assert d.tests["statistics_after"]["status"]["E_b"] == "not identifiable"
