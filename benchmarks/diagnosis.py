@@ -228,20 +228,23 @@ def variant_matrix() -> list[tuple[str, str, dict[str, float], int, str]]:
     from data_synth.scenes import EFFECTS
 
     d = {e: EFFECTS[e].default for e in EFFECTS}
-    cases = []
-    for beam, effs in (("membrane", ("gravity", "clamp_slip", "actuator_error",
-                                     "membrane_offset")),
-                       ("homogeneous", ("gravity", "clamp_slip", "actuator_error"))):
-        b = beam[:4]
-        for e in effs:
+    g = "gripped_rest"
+    # the controls and gravity first (a false alarm or the valley shows early)
+    return [("v-memb-control-s0", "membrane", {}, 0, g),
+            ("v-memb-gravity", "membrane", {"gravity": d["gravity"]}, 0, g),
+            ("v-homo-control-s0", "homogeneous", {}, 0, g),
+            ("v-homo-gravity", "homogeneous", {"gravity": d["gravity"]}, 0, g),
+            ("v-memb-actuator_error", "membrane", {"actuator_error": d["actuator_error"]},
+             0, g),
+            ("v-memb-gravity+actuator_offset", "membrane",
+             {"gravity": 1.0, "actuator_offset": -1.0}, 0, "nominal"),
+            ("v-memb-clamp_slip", "membrane", {"clamp_slip": d["clamp_slip"]}, 0, g),
             # the membrane raised to mid-height (the file says it is at the bottom)
-            m = 1.25 if e == "membrane_offset" else d[e]
-            cases.append((f"v-{b}-{e}", beam, {e: m}, 0, "gripped_rest"))
-        cases.append((f"v-{b}-control-s0", beam, {}, 0, "gripped_rest"))
-    cases.append(("v-memb-control-s1", "membrane", {}, 1, "gripped_rest"))
-    cases.append(("v-memb-gravity+actuator_offset", "membrane",
-                  {"gravity": 1.0, "actuator_offset": -1.0}, 0, "nominal"))
-    return cases
+            ("v-memb-membrane_offset", "membrane", {"membrane_offset": 1.25}, 0, g),
+            ("v-homo-clamp_slip", "homogeneous", {"clamp_slip": d["clamp_slip"]}, 0, g),
+            ("v-homo-actuator_error", "homogeneous",
+             {"actuator_error": d["actuator_error"]}, 0, g),
+            ("v-memb-control-s1", "membrane", {}, 1, g)]
 
 
 def run_variant(work: Path, name: str, beam: str, effects: dict[str, float], seed: int,
@@ -272,8 +275,11 @@ def run_variant(work: Path, name: str, beam: str, effects: dict[str, float], see
     rd = work / name / "run"
     if not (rediagnose and (rd / "invert" / "result.json").exists()):
         shutil.rmtree(rd, ignore_errors=True)
+    # the membrane beam on the demo's mesh (plus the layer's own cells), the homogeneous
+    # one on the file's default (2 cells through the thickness lock in bending)
     res = run(data / "experiment.toml", out=rd, workers=workers, budget=budget, seed=0,
-              mesh=INV_MESH, levels=levels, diagnose=True, report=False, rerun=False,
+              mesh=INV_MESH if beam == "membrane" else None, levels=levels, diagnose=True,
+              report=False, rerun=False,
               truth=data / "truth.json", calib_left=data / "calib" / "left",
               calib_right=data / "calib" / "right", board=data / "calib" / "board.json",
               redo=("diagnose",) if rediagnose else ())
