@@ -633,10 +633,27 @@ def _diagnosis(doc, files, d) -> None:
         rows = []
         for f in found:
             sig = f.get("sigma") or {}
+            used = f.get("declared_used") or {}
+            ru = f.get("runner_up")
             rows.append([f.get("effect"), ", ".join(
-                f"{k} = {fmt(v)}" + (f" +- {fmt(sig[k], 2)}" if sig.get(k) is not None else "")
-                for k, v in (f.get("values") or {}).items()), f.get("delta_chi2")])
-        doc.table(["effect", "values", "delta chi2"], rows, num={2})
+                f"{k} = {fmt(v)}" + (" (declared, used)" if k in used else
+                                     f" +- {fmt(sig[k], 2)}" if sig.get(k) is not None
+                                     else "")
+                for k, v in (f.get("values") or {}).items()), f.get("delta_chi2"),
+                "-" if not ru else f"{ru} ({f.get('runner_up_basis')}): delta BIC "
+                f"{fmt(f.get('delta_bic'), 3)}"
+                + ("" if f.get("distinct", True) else ", not told apart")])
+        doc.table(["effect", "values", "delta chi2", "runner-up"], rows, num={2})
+    st = (d.get("tests") or {}).get("statistics_after") or {}
+    if st.get("combinations"):
+        doc.p("Not identifiable one by one; measured instead: " + "; ".join(
+            f"{c['label']} = {fmt(c['value'])} +- {fmt(100 * c['sigma_rel'], 2)} %"
+            for c in st["combinations"]))
+    inv_ = (d.get("tests") or {}).get("scale_invariance")
+    if inv_ and inv_.get("holds"):
+        doc.p("No force is observed: the base model is invariant to the common scale of "
+              f"{', '.join(inv_.get('moduli') or [])} (checked on its Jacobian); an effect "
+              "that breaks it (gravity) was searched along that valley.")
     rk = d.get("ranking") or []
     if rk:
         doc.raw("<h3>Ranked candidates (projected score test)</h3>")

@@ -64,6 +64,9 @@ def test_complete_run(run):
     assert diag["verdict"] in text
     for r in diag["ranking"]:
         assert r["effect"] in text
+    for f in diag["found"]:            # the competing explanation and the evidence
+        if f.get("runner_up"):
+            assert f"{f['runner_up']} ({f['runner_up_basis']}): delta BIC" in text
     calib = json.loads((run / "calibrate" / "calib.json").read_text())
     assert fmt(calib["report"]["stereo_rms_px"]) in text
     stages = json.loads((run / "run.json").read_text())["stages"]
