@@ -914,7 +914,9 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
     group = tuple(scale_group)
     invariance = None
     if group:
-        holds = scale_group_invariant(Js, space, names, group)
+        # on the exact finite-difference Jacobian at the fit (the polish's columns are
+        # Broyden updates: not exact enough to show an exact invariance)
+        holds = scale_group_invariant(J * scale[:, None], space, names, group)
         invariance = {"moduli": list(group), "holds": bool(holds)}
         if not holds:
             say(f"note: the model is not invariant to the common scale of {', '.join(group)}"

@@ -162,3 +162,19 @@ def test_a_modulus_flat_up_to_solver_noise_does_not_freeze_the_refits():
     assert d.found and d.found[0]["effect"] == "actuator_error", d.summary()
     assert abs(d.found[0]["values"]["lift_scale"] - 1.04) < 0.004
     assert d.tests["statistics_after"]["status"]["E_b"] == "not identifiable"
+
+
+def test_the_invariance_is_checked_on_the_exact_jacobian_not_the_polished_one():
+    """As softscope diagnose runs it: the base fit polished first, the moduli's columns
+    updated by Broyden's formula there (FE parameters are not 'cheap'): those columns are
+    not exact enough to show the invariance, the exact ones at the fit are."""
+    obs = data({"density": 1030.0})
+    fit = base_fit(obs, ("E_b", "E_a"), 3.2e7)
+    cands = [c for c in library() if c.name in ("gravity", "actuator_error")]
+    d = diagnose(simulate, obs, space(("E_b", "E_a")), fit, lift=lift_of(TIMES),
+                 candidates=cands, scale_group=("E_b", "E_a"),
+                 declared={"density": 1030.0}, polish_base=3,
+                 cheap=("lift_scale", "lift_offset"))
+    assert d.tests["scale_invariance"]["holds"] is True
+    assert d.found[0]["effect"] == "gravity", d.summary()
+    assert abs(d.params_after["E_b"] / 4e5 - 1) < 0.02
