@@ -166,8 +166,10 @@ def test_a_modulus_flat_up_to_solver_noise_does_not_freeze_the_refits():
 
 def test_the_invariance_is_checked_on_the_exact_jacobian_not_the_polished_one():
     """As softscope diagnose runs it: the base fit polished first, the moduli's columns
-    updated by Broyden's formula there (FE parameters are not 'cheap'): those columns are
-    not exact enough to show the invariance, the exact ones at the fit are."""
+    updated by Broyden's formula there (FE parameters are not 'cheap'); the invariance is
+    judged on the exact columns at the fit. (On this analytic beam the Broyden columns
+    happen to keep it too; on the rendered membrane-beam variant they did not, and gravity
+    was refitted locally: benchmarks/diagnosis.py --variants, v-memb-gravity.)"""
     obs = data({"density": 1030.0})
     fit = base_fit(obs, ("E_b", "E_a"), 3.2e7)
     cands = [c for c in library() if c.name in ("gravity", "actuator_error")]
