@@ -260,7 +260,8 @@ def run_variant(work: Path, name: str, beam: str, effects: dict[str, float], see
     settings = {"beam": beam, "effects": effects, "seed": seed, "ref": lift_reference,
                 "render": {k: list(v) if isinstance(v, tuple) else v
                            for k, v in VARIANT_RENDER.items()},
-                "truth_mesh": list(VARIANT_TRUTH_MESH), "format": 1}
+                "truth_mesh": list(VARIANT_TRUTH_MESH),
+                "scene": repr(variant_scene(beam, effects, lift_reference))}
     stamp = data / "bench_settings.json"
     t0 = time.time()
     if not (stamp.exists() and (data / "truth.json").exists()
