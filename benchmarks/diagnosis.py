@@ -509,8 +509,9 @@ def _run_all(cases, one, work: Path, args) -> list[dict[str, Any]]:
 
 
 def main_variants(args) -> list[dict[str, Any]]:
-    if args.report:
-        rows = [r for f in args.report for r in json.loads(Path(f).read_text())]
+    if args.report:   # several files: a later row replaces an earlier one of the same case
+        by_case = {r["case"]: r for f in args.report for r in json.loads(Path(f).read_text())}
+        rows = list(by_case.values())
         print(variants_table(rows))
         print(variants_line(rows))
         return rows
