@@ -453,16 +453,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.variants:
         return main_variants(args)
     if args.report:
-        by_case: dict[str, dict[str, Any]] = {}
-        for f in args.report:
-            for r in json.loads(Path(f).read_text()):
-                by_case[r["case"]] = r
-        rows = list(by_case.values())
-        print(table(rows))
-        print(summary_line(rows))
-        return rows
-    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="diag-bench-"))
-    work.mkdir(parents=True, exist_ok=True)
+        return _report(args.report, table, summary_line)
+    work = _workdir(args, "diag-bench-")
     cases = matrix(args.seeds, args.quick)
     if args.only:
         cases = [c for c in cases if any(c[0].startswith(o) for o in args.only)] or cases[:0]
@@ -481,6 +473,22 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     print(table(rows))
     print(summary_line(rows))
     return rows
+
+
+def _report(files, table_of, line_of) -> list[dict[str, Any]]:
+    """The table and last line of rows written by --json (several files: a later row
+    replaces an earlier one of the same case); nothing is run."""
+    by_case = {r["case"]: r for f in files for r in json.loads(Path(f).read_text())}
+    rows = list(by_case.values())
+    print(table_of(rows))
+    print(line_of(rows))
+    return rows
+
+
+def _workdir(args, prefix: str) -> Path:
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix=prefix))
+    work.mkdir(parents=True, exist_ok=True)
+    return work
 
 
 def _run_all(cases, one, work: Path, args) -> list[dict[str, Any]]:
@@ -509,14 +517,9 @@ def _run_all(cases, one, work: Path, args) -> list[dict[str, Any]]:
 
 
 def main_variants(args) -> list[dict[str, Any]]:
-    if args.report:   # several files: a later row replaces an earlier one of the same case
-        by_case = {r["case"]: r for f in args.report for r in json.loads(Path(f).read_text())}
-        rows = list(by_case.values())
-        print(variants_table(rows))
-        print(variants_line(rows))
-        return rows
-    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="diag-var-"))
-    work.mkdir(parents=True, exist_ok=True)
+    if args.report:
+        return _report(args.report, variants_table, variants_line)
+    work = _workdir(args, "diag-var-")
     cases = variant_matrix()
     if args.only:
         cases = [c for c in cases if any(c[0].startswith(o) for o in args.only)]
