@@ -636,17 +636,25 @@ def _valley_refit(ev: _Evaluator, space: Space, names: Sequence[str],
     b = min(tried, key=lambda t: t[1])
     if not np.isfinite(b[1]):
         return {"params": None, "chi2": np.inf, "scan": scan_doc}
-    start = point(b[0])
-    rs = b[2]
     ref_names = list(names) + ([q.name] if given is None else [])
-    co = _Coords(space, ref_names, cands)
-    Js = np.zeros((rs.size, len(ref_names)))
-    _fd_columns(ev, co, start, rs, Js, scale, list(range(len(ref_names))))
+    out = _refit_from(ev, space, ref_names, cands, point(b[0]), b[2], scale, max_iter, say,
+                      cheap)
+    return {**out, "scan": scan_doc, "declared": given, "value": float(value),
+            "scale_log10": float(b[0])}
+
+
+def _refit_from(ev: _Evaluator, space: Space, names: Sequence[str],
+                cands: Sequence[Candidate], start: Mapping[str, float], rs: np.ndarray,
+                scale: np.ndarray, max_iter: int, say, cheap: Sequence[str]) -> dict:
+    """Gauss-Newton over ``names`` from ``start`` (scaled residuals ``rs`` there), its
+    Jacobian made afresh by finite differences at ``start`` (the point is far from where
+    the current Jacobian was taken: along a valley, or under another model)."""
+    co = _Coords(space, list(names), cands)
+    Js = np.zeros((rs.size, len(names)))
+    _fd_columns(ev, co, start, rs, Js, scale, list(range(len(names))))
     params, r_new, J_new, chi2_new, _ = _gauss_newton(ev, co, start, rs, Js, scale, max_iter,
                                                       None, say, cheap)
-    return {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new, "names": ref_names,
-            "scan": scan_doc, "declared": given, "value": float(value),
-            "scale_log10": float(b[0])}
+    return {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new, "names": list(names)}
 
 
 def _switch_refit(ev: _Evaluator, space: Space, names: Sequence[str],
@@ -660,13 +668,7 @@ def _switch_refit(ev: _Evaluator, space: Space, names: Sequence[str],
     if r0 is None:
         say(f"  {c.name}: the other model's simulation failed ({ev.last_error})")
         return {"params": None, "chi2": np.inf}
-    rs = r0 * scale
-    co = _Coords(space, list(names), cands)
-    Js = np.zeros((rs.size, len(names)))
-    _fd_columns(ev, co, start, rs, Js, scale, list(range(len(names))))
-    params, r_new, J_new, chi2_new, _ = _gauss_newton(ev, co, start, rs, Js, scale, max_iter,
-                                                      None, say, cheap)
-    return {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new, "names": list(names)}
+    return _refit_from(ev, space, names, cands, start, r0 * scale, scale, max_iter, say, cheap)
 
 
 def fit_statistics(J: np.ndarray, space: Space, names: Sequence[str],
@@ -695,12 +697,12 @@ def fit_statistics(J: np.ndarray, space: Space, names: Sequence[str],
         return {"sigma": {}, "status": {}, "combinations": [], "flat_directions": []}
     _, sv, Vt = np.linalg.svd(J, full_matrices=False)
     sv = np.concatenate([sv, np.zeros(p - len(sv))]) if len(sv) < p else sv
-    smax = float(sv.max()) if sv.max() > 0 else 1.0
-    flat, stiff = [], []
-    for k in range(p):
-        ext = 0.5 * float(np.abs(Vt[k]) @ (co.hi - co.lo))
-        (flat if sv[k] <= 1e-9 * smax or 1.0 / sv[k] > flat_fraction * ext
-         else stiff).append(k)
+    if len(Vt) < p:  # fewer residuals than parameters: complete the basis
+        Q, _ = np.linalg.qr(np.concatenate([Vt.T, np.eye(p)], axis=1))
+        Vt = Q[:, :p].T
+    from .identifiability import split_flat
+
+    flat, stiff = split_flat(sv, Vt, co.lo, co.hi, flat_fraction)
     n = J.shape[0]
     dof = max(n - p, 1) if dof is None else max(int(dof), 1)
     Vs = Vt[stiff].T
@@ -1003,6 +1005,23 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
         def valley(row) -> bool:
             return bool(group) and row["_c"].breaks_scale and row["_c"].dim == 1
 
+        def judge(c: Candidate, rank_row: dict, v: Mapping[str, Any]) -> None:
+            """Accept a refit when its chi2 drop exceeds the chi-square(d) quantile at
+            alpha / K, the BIC falls, and the drop is at least half of the misfit beyond
+            noise (a candidate that only nibbles at a residual it cannot shape is not the
+            missing physics); the best accepted one is kept."""
+            nonlocal best
+            d_chi2 = chi2_cur - v["chi2"]
+            crit = stats.chi2.ppf(1 - alpha / max(K, 1), c.dim)
+            ok = d_chi2 > crit and d_chi2 - c.dim * np.log(r_cur.size) > 0 \
+                and d_chi2 >= 0.5 * excess
+            rank_row.update(refit_delta_chi2=float(d_chi2), refit_accepted=bool(ok))
+            refits.append({"effect": c.name, "chi2": float(v["chi2"]), "dim": c.dim,
+                           "accepted": bool(ok)})
+            if ok and (best is None or v["chi2"] < best[1]["chi2"]):
+                best = (c, _refit_entry(c, v["params"], v["r"], v["J"], v["chi2"], v["names"],
+                                        space, cands, declared, v.get("declared")), d_chi2)
+
         order = list(rows[:refit_top]) + [x for x in rows[refit_top:] if valley(x)]
         for i_row, row in enumerate(order):
             c = row["_c"]
@@ -1014,17 +1033,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                                   max_iter, say, cheap)
                 if v["params"] is None:
                     rank_row.update(refit_delta_chi2=None, refit_accepted=False)
-                    continue
-                d_chi2 = chi2_cur - v["chi2"]
-                crit = stats.chi2.ppf(1 - alpha / max(K, 1), c.dim)
-                row_ok = (d_chi2 > crit and d_chi2 - c.dim * np.log(r_cur.size) > 0
-                          and d_chi2 >= 0.5 * excess)
-                rank_row.update(refit_delta_chi2=float(d_chi2), refit_accepted=bool(row_ok))
-                refits.append({"effect": c.name, "chi2": float(v["chi2"]), "dim": c.dim,
-                               "accepted": bool(row_ok)})
-                if row_ok and (best is None or v["chi2"] < best[1]["chi2"]):
-                    best = (c, _refit_entry(c, v["params"], v["r"], v["J"], v["chi2"],
-                                            v["names"], space, cands, declared, None), d_chi2)
+                else:
+                    judge(c, rank_row, v)
                 continue
             if c.switch:
                 continue
@@ -1038,19 +1048,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                     rank_row["valley_scan"] = v["scan"]
                     if v["params"] is None:
                         rank_row.update(refit_delta_chi2=None, refit_accepted=False)
-                        continue
-                    d_chi2 = chi2_cur - v["chi2"]
-                    crit = stats.chi2.ppf(1 - alpha / max(K, 1), c.dim)
-                    bic_gain = d_chi2 - c.dim * np.log(r_cur.size)
-                    row_ok = d_chi2 > crit and bic_gain > 0 and d_chi2 >= 0.5 * excess
-                    rank_row.update(refit_delta_chi2=float(d_chi2),
-                                    refit_accepted=bool(row_ok))
-                    refits.append({"effect": c.name, "chi2": float(v["chi2"]), "dim": c.dim,
-                                   "accepted": bool(row_ok)})
-                    if row_ok and (best is None or v["chi2"] < best[1]["chi2"]):
-                        best = (c, _refit_entry(c, v["params"], v["r"], v["J"], v["chi2"],
-                                                v["names"], space, cands, declared,
-                                                v["declared"]), d_chi2)
+                    else:
+                        judge(c, rank_row, v)
                     continue
             if i_row and row["score"] < refit_ratio * rows[0]["score"]:
                 continue  # far behind the best: not worth a refit
@@ -1083,18 +1082,8 @@ def diagnose(simulate: Callable[[Mapping[str, float]], Any], observations: Obser
                 if scanned and scanned["chi2"] < chi2_new:
                     params, r_new, J_new, chi2_new = (scanned["params"], scanned["r"],
                                                       scanned["J"], scanned["chi2"])
-                    d_chi2 = chi2_cur - chi2_new
-            crit = stats.chi2.ppf(1 - alpha / max(K, 1), c.dim)
-            bic_gain = d_chi2 - c.dim * np.log(r_cur.size)
-            # it must also explain at least half of the misfit beyond noise: a candidate
-            # that only nibbles at a residual it cannot shape is not the missing physics
-            row_ok = d_chi2 > crit and bic_gain > 0 and d_chi2 >= 0.5 * excess
-            rank_row.update(refit_delta_chi2=float(d_chi2), refit_accepted=bool(row_ok))
-            refits.append({"effect": c.name, "chi2": float(chi2_new), "dim": c.dim,
-                           "accepted": bool(row_ok)})
-            if row_ok and (best is None or chi2_new < best[1]["chi2"]):
-                best = (c, _refit_entry(c, params, r_new, J_new, chi2_new, co.names, space,
-                                        cands, declared, None), d_chi2)
+            judge(c, rank_row, {"params": params, "r": r_new, "J": J_new, "chi2": chi2_new,
+                                "names": co.names})
         if best is None:
             break
         c, res, d_chi2 = best

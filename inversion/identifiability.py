@@ -352,14 +352,7 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
     if len(Vt) < p:  # fewer residuals than parameters: complete the basis
         Q, _ = np.linalg.qr(np.concatenate([Vt.T, np.eye(p)], axis=1))
         Vt = Q[:, :p].T
-    smax = float(s.max()) if p and s.max() > 0 else 1.0
-    flat_idx, stiff_idx = [], []
-    for k in range(p):
-        ext = 0.5 * float(np.abs(Vt[k]) @ (hi - lo))
-        if s[k] <= 1e-9 * smax or 1.0 / s[k] > flat_fraction * ext:
-            flat_idx.append(k)
-        else:
-            stiff_idx.append(k)
+    flat_idx, stiff_idx = split_flat(s, Vt, lo, hi, flat_fraction)
     Vs = Vt[stiff_idx].T
     cov = (Vs / s[stiff_idx] ** 2) @ Vs.T * max(1.0, red) if stiff_idx else np.zeros((p, p))
 
@@ -575,6 +568,19 @@ def analyze(space: Space, z: np.ndarray, jacobian: np.ndarray, residuals: np.nda
         equivalences=tuple(eqs), chi2=chi2, dof=dof, singular_values=tuple(float(x) for x in s),
         coordinates=tuple(labels), covariance_z=cov, delta_chi2=delta, notes=tuple(notes),
         space=space)
+
+
+def split_flat(s: np.ndarray, Vt: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               flat_fraction: float) -> tuple[list[int], list[int]]:
+    """The right singular directions ``Vt`` (singular values ``s``) split into flat and
+    stiff ones: flat when the 1-sigma step ``1 / s`` exceeds ``flat_fraction`` of the search
+    box ``[lo, hi]`` along it (or ``s`` is nothing next to the largest)."""
+    smax = float(s.max()) if len(s) and s.max() > 0 else 1.0
+    flat, stiff = [], []
+    for k in range(len(s)):
+        ext = 0.5 * float(np.abs(Vt[k]) @ (hi - lo))
+        (flat if s[k] <= 1e-9 * smax or 1.0 / s[k] > flat_fraction * ext else stiff).append(k)
+    return flat, stiff
 
 
 def linked_families(points: Sequence[np.ndarray], radius2: float

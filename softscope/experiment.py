@@ -464,6 +464,12 @@ class Unknown(_Strict):
 
         return ALIASES.get(self.name, self.name)
 
+    @property
+    def centre(self) -> float:
+        """The range's centre: geometric for a log scale, else the midpoint."""
+        return math.sqrt(self.low * self.high) if self.scale == "log" else \
+            0.5 * (self.low + self.high)
+
 
 class Known(_Strict):
     """A forward-model parameter with a known value (physical units)."""
@@ -739,7 +745,7 @@ class Experiment(_Strict):
                 return float(k.value)
         for u in self.unknowns:
             if u.canonical == name:
-                return math.sqrt(u.low * u.high) if u.scale == "log" else 0.5 * (u.low + u.high)
+                return u.centre
         return None
 
     def inclusion_model(self) -> tuple[str, str]:
@@ -828,8 +834,7 @@ class Experiment(_Strict):
         # an unknown's geometric mean (log) or midpoint is only a placeholder default: the
         # inversion always passes it
         for u in self.unknowns:
-            d[u.canonical] = (math.sqrt(u.low * u.high) if u.scale == "log"
-                              else 0.5 * (u.low + u.high))
+            d[u.canonical] = u.centre
         d.update(inc)
         for k in self.known:
             from fem.forward import ALIASES

@@ -164,12 +164,24 @@ def test_a_modulus_flat_up_to_solver_noise_does_not_freeze_the_refits():
     assert d.tests["statistics_after"]["status"]["E_b"] == "not identifiable"
 
 
-def test_the_invariance_is_checked_on_the_exact_jacobian_not_the_polished_one():
+def test_the_invariance_is_checked_on_the_exact_jacobian_not_the_polished_one(monkeypatch):
     """As softscope diagnose runs it: the base fit polished first, the moduli's columns
-    updated by Broyden's formula there (FE parameters are not 'cheap'); the invariance is
-    judged on the exact columns at the fit. (On this analytic beam the Broyden columns
-    happen to keep it too; on the rendered membrane-beam variant they did not, and gravity
-    was refitted locally: benchmarks/diagnosis.py --variants, v-memb-gravity.)"""
+    updated by Broyden's formula there (FE parameters are not 'cheap'), which are not
+    exact. The polish here returns its Jacobian with the moduli's columns off by 5 %, as
+    Broyden's were on a rendered recording (the check failed there, and gravity was then
+    refitted locally to a density of 3217): the invariance must be judged on the exact
+    columns at the fit."""
+    import inversion.diagnose as D
+
+    polish = D._gauss_newton
+
+    def inexact(*a, **k):
+        params, r, J, chi2, it = polish(*a, **k)
+        J = J.copy()
+        J[:, 0] *= 1.05            # E_b's column: a Broyden update, not the derivative
+        return params, r, J, chi2, it
+
+    monkeypatch.setattr(D, "_gauss_newton", inexact)
     obs = data({"density": 1030.0})
     fit = base_fit(obs, ("E_b", "E_a"), 3.2e7)
     cands = [c for c in library() if c.name in ("gravity", "actuator_error")]
@@ -179,4 +191,4 @@ def test_the_invariance_is_checked_on_the_exact_jacobian_not_the_polished_one():
                  cheap=("lift_scale", "lift_offset"))
     assert d.tests["scale_invariance"]["holds"] is True
     assert d.found[0]["effect"] == "gravity", d.summary()
-    assert abs(d.params_after["E_b"] / 4e5 - 1) < 0.02
+    assert d.found[0]["declared_used"] == {"density": 1030.0}
