@@ -122,8 +122,8 @@ class BeamProblem:
     close as 200 x 8 x 3 uniform, at the cost of 100 (benchmarks/mesh_convergence.py).
     ``inclusion = "layer"``: a stiff layer of finite thickness (2 W_z at height C_z over x
     in C_x -+ W_x, full width) meshed as cells of its own, keeping its own bending (a
-    membrane has none: a 0.5 mm layer 300 times stiffer than the matrix carries about a
-    quarter of the section's bending stiffness, which a membrane leaves out): node planes
+    membrane has none: a 0.5 mm layer 300 times stiffer than the matrix carries a third of
+    the 3 mm section's bending stiffness, which a membrane leaves out): node planes
     on its faces follow C_z -+ W_z at every parameter set (so C_z and W_z are smooth
     unknowns with no cell partly inside), with ``layer_cells`` cells through it; the
     mesh's other z planes stay as ``mesh`` and ``z_breaks`` give them.
@@ -490,10 +490,7 @@ class ForwardModel:
             cz = params.get("C_z")
             if cz is not None:
                 cz = cz + params["membrane_dz"]
-        kind = self.inclusion_kind(params)
-        if kind == "layer" and cz is None:
-            raise InputError("a layer needs C_z and W_z (its mid-height and half-thickness, "
-                             "mm)")
+        kind = self.inclusion_kind(params)   # (a layer's faces were checked by its mesh)
         if kind == "membrane":
             if cz is None or params.get("W_z") is None:
                 raise InputError("a membrane needs C_z and W_z (its mid-height and "
