@@ -18,8 +18,9 @@ element, ``BeamProblem.element``, ``:zB`` for a node plane at height B mm) it pr
   error, not a forecast of a run. E_a*W_z's share is sensitive to the weights: on 100 x 8 x
   3 graded 3 it is -2.2 % here, and -4.6 % in ``benchmarks/membrane_six.py --linearised``
   (each pin weighted by its own tracked sigma, the registration profiled, the truth of a
-  rendered recording; -0.6 % there with this script's per-axis weights, a scratch run). For a
-  forecast of a run use that script, which fits as ``softscope invert`` does.
+  rendered recording; -0.6 % there with this script's per-axis weights, in a one-off run:
+  not an option of either script). For a forecast of a run use that script, which fits as
+  ``softscope invert`` does.
 
     python benchmarks/mesh_convergence.py [--reference 400,20,8] [--cache DIR]
         [--weights tracker|uniform] [--meshes 100,8,3 100,8,3:g3 100,8,3:g3:i ...]
