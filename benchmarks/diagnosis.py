@@ -79,9 +79,9 @@ MAGNITUDE = {
 #: came out 4-6 % high, controls included (the inversion's corrected model aims at the
 #: converged answer, which that truth is not); on 400 x 10 x 4 the control's is +1.2 %
 TRUTH_MESH = (400, 10, 4)
-#: the inversion's mesh, pinned to the one every recorded matrix used: the demo's (the
-#: membrane beam's default until session 5, now 100 x 8 x 3, whose refinements would make
-#: the matrix about three times slower)
+#: the inversion's mesh, pinned to the one every recorded matrix used: the demo's, 100 x 6 x 2
+#: (the membrane beam's default, 100 x 8 x 3, has refinements that would make the matrix
+#: about three times slower)
 INV_MESH = tuple(DEMO_MESH)
 SCENE_SET = {"fps": 10.0, "board.n_views": 10, "truth_mesh": list(TRUTH_MESH)}
 
